@@ -111,7 +111,8 @@ class Box:
     @property
     def center(self) -> np.ndarray:
         """``(lo + hi) / 2``, shape (n,); a free component ``[-inf, inf]`` has centre 0."""
-        c = 0.5 * (self.lo + self.hi)
+        with np.errstate(invalid="ignore"):
+            c = 0.5 * (self.lo + self.hi)
         return np.where(np.isnan(c), 0.0, c)
 
     # -- relations ----------------------------------------------------------------------
@@ -153,7 +154,8 @@ class Box:
         return bool(np.array_equal(self.lo, other.lo) and np.array_equal(self.hi, other.hi))
 
     def __hash__(self) -> int:
-        return hash((self.lo.tobytes(), self.hi.tobytes()))
+        # adding 0.0 maps -0.0 to 0.0, so boxes that compare equal hash alike
+        return hash(((self.lo + 0.0).tobytes(), (self.hi + 0.0).tobytes()))
 
     def __repr__(self) -> str:
         return f"Box(lo={self.lo.tolist()}, hi={self.hi.tolist()})"
