@@ -1,0 +1,953 @@
+"""Scenarios as data: frozen dataclasses loaded from TOML files and validated.
+
+A :class:`Scenario` holds everything a closed-loop run of the paper's method needs: the
+system and its parameter overrides, the plant, the control step ``h``, the MPC horizon
+``D`` and the number of sub-intervals per step (section V), the start state, the input
+box ``U``, the safe box ``X_s`` (the terminal set of the backup policy), the goal box and
+the unsafe boxes ``X_u`` (eq. (19)), the GP's hyper-parameters and first observations,
+the ground truth of the unknown function, the cost of eqs. (21)-(22) and the planner's
+settings.
+
+Scenario files are TOML (see ``docs/scenario_schema.md``); the key names are the field
+names below. Four files are shipped with the package (:func:`builtin_scenarios`):
+``car_paper`` and ``quad_paper`` reproduce ``case_studies.md`` A and B with the paper's
+equations as the plant, ``car`` and ``quad`` run the same tasks on the MuJoCo plants.
+
+>>> s = load_scenario("car_paper")
+>>> s.h, s.horizon, s.substeps
+(0.05, 4, 7)
+
+Every check raises :class:`ScenarioError` (a ``ValueError``; wrong types raise
+:class:`ScenarioTypeError`, also a ``TypeError``) whose message names the offending key
+path (``gp.sigma_f``, ``unsafe[2].lo``, ``safe.hi[3] (v)``) and value; the loaders prefix
+the file. Unknown keys are errors that suggest the closest known key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import re
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from importlib import resources
+from itertools import product
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safemm.box import Box
+from safemm.systems import SYSTEMS, CarParams, QuadParams, System, make_system
+
+__all__ = [
+    "ScenarioError",
+    "ScenarioTypeError",
+    "GPConfig",
+    "CostConfig",
+    "PlannerConfig",
+    "Scenario",
+    "load_scenario",
+    "builtin_scenarios",
+    "scenario_from_dict",
+    "scenario_to_dict",
+    "scenario_to_toml",
+    "validate",
+    "parse_number",
+    "PLANTS",
+    "TRUTHS",
+    "GP_BOUNDS",
+    "INTEGRATORS",
+    "EXPLORE_COSTS",
+]
+
+PLANTS = ("mujoco", "ode")
+"""Plant kinds: the MuJoCo model or the paper's equations integrated by an ODE solver."""
+TRUTHS = ("reference_ice", "reference_wind", "random_wind", "scene")
+"""Ground truths of the unknown function ``w = g(x)``."""
+GP_BOUNDS = ("certified", "reference")
+"""How the GP band is bounded over a box: sound tables, or the paper's grid sampling."""
+INTEGRATORS = ("certified", "rk4")
+"""Integrators of the embedding system."""
+EXPLORE_COSTS = ("info", "altitude")
+"""Explore costs: eq. (22) (car) or ``-sum_d C_d,z`` (quadrotor)."""
+
+# Which (system, plant) pairs each truth serves. The MuJoCo car's ice is its scene's
+# friction patches; the quadrotor's wind is a force the plant applies, on either plant.
+_TRUTH_USE = {
+    "reference_ice": {("car", "ode")},
+    "reference_wind": {("quadrotor", "ode"), ("quadrotor", "mujoco")},
+    "random_wind": {("quadrotor", "ode"), ("quadrotor", "mujoco")},
+    "scene": {("car", "mujoco")},
+}
+_PARAMS = {"car": CarParams, "quadrotor": QuadParams}
+# The plane drawn by plots: (X, Y) for the car, (y, z) for the quadrotor.
+_PLANES = {"car": (0, 1), "quadrotor": (0, 2)}
+_DT_RTOL = 1e-9
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario; the message names the key path and the offending value."""
+
+
+class ScenarioTypeError(ScenarioError, TypeError):
+    """A scenario value of the wrong type."""
+
+
+# ---------------------------------------------------------------------------------------
+# Scalar parsing
+# ---------------------------------------------------------------------------------------
+
+_NUM = r"(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
+_EXPR = re.compile(
+    rf"^\s*(?P<sign>[+-])?\s*(?:(?P<inf>inf)|(?P<num>{_NUM})?\s*(?P<star>\*)?\s*(?P<pi>pi)?)"
+    rf"\s*(?:/\s*(?P<den>{_NUM}))?\s*$"
+)
+
+
+def parse_number(value: Any, path: str = "value") -> float:
+    """A float from a number or from a tiny multiple-of-pi expression (no ``eval``).
+
+    Accepted strings: an optional sign, then ``inf``, a number, ``pi``, ``<number>pi`` or
+    ``<number>*pi``, optionally followed by ``/<number>``: ``"2pi"``, ``"-pi/3"``,
+    ``"0.5*pi"``, ``"3pi/2"``, ``"-inf"``.
+
+    >>> parse_number("-pi/3") == -math.pi / 3
+    True
+
+    Raises
+    ------
+    ScenarioTypeError
+        If ``value`` is neither a number nor a string (booleans are rejected).
+    ScenarioError
+        If the string is not such an expression, divides by zero, or the value is NaN.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float, str, np.integer, np.floating)):
+        raise ScenarioTypeError(f"{path} must be a number, got {type(value).__name__} {value!r}")
+    if isinstance(value, str):
+        m = _EXPR.match(value.lower())
+        if m is None or not (m["inf"] or m["num"] or m["pi"]) or (m["star"] and not m["pi"]):
+            raise ScenarioError(
+                f"{path} = {value!r} is not a number or an expression such as '2pi', "
+                "'-pi/3', '0.5*pi', 'inf'"
+            )
+        if m["inf"]:
+            if m["den"]:
+                raise ScenarioError(f"{path} = {value!r}: 'inf' cannot be divided")
+            out = math.inf
+        else:
+            out = float(m["num"]) if m["num"] else 1.0
+            if m["pi"]:
+                out *= math.pi
+            if m["den"]:
+                den = float(m["den"])
+                if den == 0.0:
+                    raise ScenarioError(f"{path} = {value!r} divides by zero")
+                out /= den
+        out = -out if m["sign"] == "-" else out
+    else:
+        out = float(value)
+    if math.isnan(out):
+        raise ScenarioError(f"{path} is NaN")
+    return out
+
+
+def _finite(value: Any, path: str) -> float:
+    out = parse_number(value, path)
+    if not math.isfinite(out):
+        raise ScenarioError(f"{path} must be finite, got {out!r}")
+    return out
+
+
+def _positive(value: Any, path: str) -> float:
+    out = _finite(value, path)
+    if out <= 0.0:
+        raise ScenarioError(f"{path} must be positive, got {out!r}")
+    return out
+
+
+def _int(value: Any, path: str, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ScenarioTypeError(f"{path} must be an integer, got {type(value).__name__} {value!r}")
+    out = int(value)
+    if minimum is not None and out < minimum:
+        kind = "positive" if minimum == 1 else f">= {minimum}"
+        raise ScenarioError(f"{path} must be {kind}, got {out}")
+    return out
+
+
+def _str(value: Any, path: str, choices: tuple[str, ...] | None = None) -> str:
+    if not isinstance(value, str):
+        raise ScenarioTypeError(f"{path} must be a string, got {type(value).__name__} {value!r}")
+    if choices is not None and value not in choices:
+        hint = difflib.get_close_matches(value, choices, n=1)
+        tip = f"; did you mean {hint[0]!r}?" if hint else ""
+        raise ScenarioError(f"unknown {path} {value!r}; known: {list(choices)}{tip}")
+    return value
+
+
+def _seq(value: Any, path: str) -> list:
+    if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__"):
+        raise ScenarioTypeError(f"{path} must be a list, got {type(value).__name__} {value!r}")
+    return list(value)
+
+
+def _vector(value: Any, path: str, *, finite: bool = True) -> tuple[float, ...]:
+    conv = _finite if finite else parse_number
+    return tuple(conv(v, f"{path}[{i}]") for i, v in enumerate(_seq(value, path)))
+
+
+def _indices(value: Any, path: str) -> tuple[int, ...]:
+    out = tuple(_int(v, f"{path}[{i}]", 0) for i, v in enumerate(_seq(value, path)))
+    if not out:
+        raise ScenarioError(f"{path} must not be empty")
+    if len(set(out)) != len(out):
+        raise ScenarioError(f"{path} repeats an index: {list(out)}")
+    return out
+
+
+def _check_indices(dims: tuple[int, ...] | None, n: int, path: str) -> None:
+    if dims is None:
+        return
+    bad = [i for i in dims if i >= n]
+    if bad:
+        raise ScenarioError(
+            f"{path} = {list(dims)} has index(es) {bad} outside the state (n = {n})"
+        )
+
+
+# ---------------------------------------------------------------------------------------
+# Configuration dataclasses
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class GPConfig:
+    """Gaussian-process learner of the unknown function (paper section IV-B).
+
+    Kernel ``k(a, b) = sigma_f exp(-|a - b|^2 / (2 l^2))``, noise ``sigma_n^2`` on the
+    diagonal (the reference code's convention, ``case_studies.md``).
+    """
+
+    sigma_f: float
+    """Signal *variance* ``s2`` of the RBF kernel (unit of ``w`` squared)."""
+    length_scale: float
+    """Length scale ``l`` (unit of the GP inputs: m for both case studies)."""
+    sigma_n: float
+    """Observation-noise standard deviation (unit of ``w``)."""
+    beta: float = 3.0
+    """Band half-width in posterior standard deviations (1): the box bound encloses
+    ``mean +- beta sd``; 3 is a pointwise 99.7 % interval, not a uniform band."""
+    bound: str = "certified"
+    """Box bound of the band: ``"certified"`` (sound tables) or ``"reference"`` (the
+    paper's grid sampling, not sound)."""
+    domain_lo: tuple[float, ...]
+    """Lower corner of the tabulated domain of the GP inputs, shape (q,) (unit of the
+    inputs); ``q = len(system.gp_inputs)``."""
+    domain_hi: tuple[float, ...]
+    """Upper corner of the tabulated domain, shape (q,), ``domain_lo < domain_hi``."""
+    cells: tuple[int, ...] | None = None
+    """Grid cells per axis of the certified tables, shape (q,) (1); None: the learner's
+    default."""
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_f", "length_scale", "sigma_n", "beta"):
+            object.__setattr__(self, name, _positive(getattr(self, name), f"gp.{name}"))
+        object.__setattr__(self, "bound", _str(self.bound, "gp.bound", GP_BOUNDS))
+        lo = _vector(self.domain_lo, "gp.domain_lo")
+        hi = _vector(self.domain_hi, "gp.domain_hi")
+        if len(lo) != len(hi):
+            raise ScenarioError(
+                f"gp.domain_lo has {len(lo)} components and gp.domain_hi {len(hi)}"
+            )
+        if not lo:
+            raise ScenarioError("gp.domain_lo must not be empty")
+        bad = [f"[{i}]: {a!r} >= {b!r}" for i, (a, b) in enumerate(zip(lo, hi)) if a >= b]
+        if bad:
+            raise ScenarioError(
+                f"gp.domain_lo must be below gp.domain_hi; not so in {', '.join(bad)}"
+            )
+        object.__setattr__(self, "domain_lo", lo)
+        object.__setattr__(self, "domain_hi", hi)
+        if self.cells is not None:
+            raw = _seq(self.cells, "gp.cells")
+            cells = tuple(_int(c, f"gp.cells[{i}]", 1) for i, c in enumerate(raw))
+            if len(cells) != len(lo):
+                raise ScenarioError(
+                    f"gp.cells = {list(cells)} has {len(cells)} entries, the domain {len(lo)}"
+                )
+            object.__setattr__(self, "cells", cells)
+
+    @property
+    def q(self) -> int:
+        """Number of GP inputs."""
+        return len(self.domain_lo)
+
+    @property
+    def domain(self) -> Box:
+        """The tabulated domain as a box of GP inputs."""
+        return Box(self.domain_lo, self.domain_hi)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CostConfig:
+    """The MPC cost: goal term of eq. (21) and explore term of eq. (22)."""
+
+    goal_dims: tuple[int, ...] | None = None
+    """State indices of the distance between box centre and goal centre in eq. (21);
+    None: all."""
+    explore: str
+    """Explore cost: ``"info"`` (eq. (22), the car) or ``"altitude"`` (``-sum_d C_d,z``,
+    the quadrotor)."""
+    explore_dims: tuple[int, ...] | None = None
+    """State indices of the distance ``|C_d - C_goal|`` in eq. (22) (car: (0, 1));
+    None: those of ``goal_dims``. Only for ``explore = "info"``."""
+    alpha: float = 5.0
+    """``alpha`` of eq. (22) (inverse unit of the GP standard deviation)."""
+    altitude_index: int = 2
+    """State index climbed by the ``"altitude"`` explore cost (quadrotor: 2, z)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "explore", _str(self.explore, "cost.explore", EXPLORE_COSTS))
+        for name in ("goal_dims", "explore_dims"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, _indices(value, f"cost.{name}"))
+        object.__setattr__(self, "alpha", _positive(self.alpha, "cost.alpha"))
+        index = _int(self.altitude_index, "cost.altitude_index", 0)
+        object.__setattr__(self, "altitude_index", index)
+        if self.explore != "info" and self.explore_dims is not None:
+            raise ScenarioError(
+                f"cost.explore_dims = {list(self.explore_dims)} is only used by "
+                f"explore = 'info', not {self.explore!r}; remove it"
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannerConfig:
+    """Settings of the sampling-based (cross-entropy) MPC planner."""
+
+    candidates: int = 512
+    """Input sequences sampled per iteration (1)."""
+    iterations: int = 6
+    """Cross-entropy iterations per plan (1)."""
+    elite: int = 32
+    """Best candidates refitting the sampling distribution (1), at most ``candidates``."""
+    integrator: str = "certified"
+    """Integrator of the embedding system: ``"certified"`` (sound) or ``"rk4"``."""
+    residual: tuple[float, ...] | None = None
+    """Known bound on the unmodelled error ``|f_plant - f_model|`` per state, shape (n,)
+    (state unit per second); None: 0."""
+
+    def __post_init__(self) -> None:
+        for name in ("candidates", "iterations", "elite"):
+            object.__setattr__(self, name, _int(getattr(self, name), f"planner.{name}", 1))
+        if self.elite > self.candidates:
+            raise ScenarioError(
+                f"planner.elite = {self.elite} exceeds planner.candidates = {self.candidates}"
+            )
+        object.__setattr__(
+            self, "integrator", _str(self.integrator, "planner.integrator", INTEGRATORS)
+        )
+        if self.residual is not None:
+            res = _vector(self.residual, "planner.residual")
+            neg = [i for i, r in enumerate(res) if r < 0]
+            if neg:
+                raise ScenarioError(
+                    f"planner.residual must be non-negative; component(s) {neg} are: {list(res)}"
+                )
+            object.__setattr__(self, "residual", res)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """One closed-loop task: system, plant, sets, learner, cost and planner.
+
+    Construction validates everything (:func:`validate`); change a scenario with
+    ``dataclasses.replace``, which validates again. Boxes are in the full state dimension
+    ``n``; an unsafe box's free components are ``[-inf, inf]``.
+    """
+
+    name: str
+    """Identifier (the built-ins' file stems)."""
+    system: str
+    """``"car"`` (kinematic bicycle, section V-A) or ``"quadrotor"`` (section V-B)."""
+    system_params: dict = field(default_factory=dict)
+    """Overrides of :class:`~safemm.systems.CarParams` / :class:`~safemm.systems.QuadParams`
+    (units of those fields), e.g. ``{"a_max": 6.0}``."""
+    plant: str
+    """``"ode"`` (the paper's equations) or ``"mujoco"``."""
+    h: float
+    """Control step: each action is held for ``h`` (s)."""
+    horizon: int
+    """MPC horizon ``D``: actions per plan (1)."""
+    substeps: int
+    """Sub-intervals of the embedding per step; every sub-interval end is checked
+    against the unsafe boxes (1)."""
+    x0: tuple[float, ...]
+    """Start state, shape (n,) (state units)."""
+    input_box: Box
+    """Input box ``U``, dimension m (input units); inside the system's own box."""
+    safe: Box
+    """Safe box ``X_s``, the backup policy's terminal set, dimension n (state units)."""
+    goal: Box
+    """Goal box, dimension n (state units); the episode ends when the state is in it."""
+    unsafe: tuple[Box, ...] = ()
+    """Unsafe boxes ``X_u``, each of dimension n (state units), free components infinite."""
+    gp: GPConfig
+    """GP learner settings."""
+    initial_observations: tuple[tuple[float, ...], ...]
+    """GP inputs (q-vectors, unit of the inputs) measured before step 0."""
+    truth: str
+    """Ground truth of ``g``: ``"reference_ice"``, ``"reference_wind"``, ``"random_wind"``
+    or ``"scene"`` (the MJCF scene embodies it)."""
+    truth_seed: int | None = None
+    """Seed of the ``"random_wind"`` family (1); only for that truth."""
+    scene: str | None = None
+    """MJCF scene file of a MuJoCo plant, relative to ``models/`` or absolute; None: the
+    plant's default."""
+    physics_dt: float | None = None
+    """MuJoCo physics step (s); ``h`` must be a whole multiple. None: the plant's
+    default. Only for MuJoCo plants."""
+    cost: CostConfig
+    """MPC cost."""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    """Planner settings."""
+    max_steps: int
+    """Episode length limit in control steps (1)."""
+    seed: int = 0
+    """Seed of the planner's random numbers (1)."""
+    description: str = ""
+    """Free text: what the scenario is and where its numbers come from."""
+    units: str = ""
+    """Which units hold (e.g. the time-rescaled car of ``case_studies.md``)."""
+
+    def __post_init__(self) -> None:
+        s = object.__setattr__
+        for name in ("name", "description", "units"):
+            s(self, name, _str(getattr(self, name), name))
+        if not self.name:
+            raise ScenarioError("name must not be empty")
+        s(self, "system", _str(self.system, "system", tuple(SYSTEMS)))
+        s(self, "plant", _str(self.plant, "plant", PLANTS))
+        s(self, "truth", _str(self.truth, "truth", TRUTHS))
+        if not isinstance(self.system_params, dict):
+            raise ScenarioTypeError(
+                f"system_params must be a table, got {type(self.system_params).__name__}"
+            )
+        s(self, "system_params", _system_params(self.system, self.system_params))
+        s(self, "h", _positive(self.h, "h"))
+        for name in ("horizon", "substeps", "max_steps"):
+            s(self, name, _int(getattr(self, name), name, 1))
+        s(self, "seed", _int(self.seed, "seed", 0))
+        if self.truth_seed is not None:
+            s(self, "truth_seed", _int(self.truth_seed, "truth_seed", 0))
+        if self.scene is not None:
+            s(self, "scene", _str(self.scene, "scene"))
+            if not self.scene.strip():
+                raise ScenarioError("scene must not be empty")
+        if self.physics_dt is not None:
+            s(self, "physics_dt", _positive(self.physics_dt, "physics_dt"))
+        s(self, "x0", _vector(self.x0, "x0"))
+        for name in ("input_box", "safe", "goal"):
+            value = getattr(self, name)
+            if not isinstance(value, Box):
+                raise ScenarioTypeError(f"{name} must be a Box, got {type(value).__name__}")
+        unsafe = tuple(_seq(self.unsafe, "unsafe"))
+        for i, b in enumerate(unsafe):
+            if not isinstance(b, Box):
+                raise ScenarioTypeError(f"unsafe[{i}] must be a Box, got {type(b).__name__}")
+        s(self, "unsafe", unsafe)
+        s(
+            self,
+            "initial_observations",
+            tuple(
+                _vector(z, f"initial_observations[{i}]")
+                for i, z in enumerate(_seq(self.initial_observations, "initial_observations"))
+            ),
+        )
+        for name, cls in (("gp", GPConfig), ("cost", CostConfig), ("planner", PlannerConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ScenarioTypeError(
+                    f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}"
+                )
+        validate(self)
+
+    # -- derived helpers ----------------------------------------------------------------
+    def system_obj(self) -> System:
+        """The system, ``make_system(system, **system_params)``."""
+        return make_system(self.system, **self.system_params)
+
+    @property
+    def plane(self) -> tuple[int, int]:
+        """State indices of the plane plots draw: (X, Y) for the car, (y, z) for the
+        quadrotor."""
+        return _PLANES[self.system]
+
+    @property
+    def extra_planes(self) -> tuple[tuple[int, int], ...]:
+        """The remaining state indices paired for further plots (car: (psi, v);
+        quadrotor: (vy, vz), (theta, omega))."""
+        rest = [i for i in range(len(self.x0)) if i not in self.plane]
+        pairs = [tuple(rest[k : k + 2]) for k in range(0, len(rest) - 1, 2)]
+        if len(rest) % 2:
+            pairs.append((rest[-2], rest[-1]) if len(rest) > 1 else (self.plane[0], rest[-1]))
+        return tuple(pairs)
+
+
+def _system_params(system: str, params: dict) -> dict:
+    known = [f.name for f in dataclasses.fields(_PARAMS[system])]
+    out = {}
+    for key, value in params.items():
+        if key not in known:
+            raise ScenarioError(_unknown_key_message(f"system_params.{key}", key, known, system))
+        out[key] = _finite(value, f"system_params.{key}")
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# Validation across fields
+# ---------------------------------------------------------------------------------------
+
+
+def _box_check(box: Box, dim: int, what: str, names: tuple[str, ...]) -> None:
+    if box.dim != dim:
+        raise ScenarioError(
+            f"{what} has {box.dim} components, the system needs {dim} ({', '.join(names)})"
+        )
+
+
+def _name(names: tuple[str, ...], i: int) -> str:
+    return f"[{i}] ({names[i]})" if i < len(names) else f"[{i}]"
+
+
+def _uncovered_point(goal: Box, boxes: list[Box]) -> np.ndarray | None:
+    """A point of ``goal`` outside the union of the closed ``boxes``, or None.
+
+    The breakpoints of the boxes inside the goal cut it into cells; each cell lies in a
+    box or is disjoint from the interiors of all, so testing the cell centres decides.
+    """
+    cuts = []
+    for i in range(goal.dim):
+        pts = {goal.lo[i], goal.hi[i]}
+        for b in boxes:
+            pts |= {v for v in (b.lo[i], b.hi[i]) if goal.lo[i] < v < goal.hi[i]}
+        pts = sorted(pts)
+        cuts.append([0.5 * (a + b) for a, b in zip(pts[:-1], pts[1:])] or [pts[0]])
+    for c in product(*cuts):
+        if not any(b.contains(np.array(c)) for b in boxes):
+            return np.array(c)
+    return None
+
+
+def validate(s: Scenario) -> None:
+    """Check a scenario's fields against each other and against its system.
+
+    Checked: the system parameters build a system; box dimensions (``input_box`` m,
+    ``safe``, ``goal``, ``unsafe`` n); ``input_box`` inside the system's own box; ``x0``
+    in the safe box and in no unsafe box; the safe box's interior apart from every unsafe
+    box; the goal neither inside one unsafe box nor covered by their union; the GP domain,
+    cells and initial observations of dimension ``q = len(system.gp_inputs)``; cost and
+    residual dimensions; plant / truth / system compatible; ``scene`` and ``physics_dt``
+    only for MuJoCo, ``h`` a whole multiple of ``physics_dt`` (relative tolerance 1e-9);
+    ``truth_seed`` exactly for ``"random_wind"``. Warns (``UserWarning``) when the start or
+    the goal's GP inputs leave the GP's tabulated domain.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the first failed check, its key path and the values.
+    """
+    try:
+        system = s.system_obj()
+    except (ValueError, TypeError) as exc:
+        raise ScenarioError(f"system_params = {s.system_params!r} are invalid: {exc}") from exc
+    n, m, names = system.n, system.m, system.state_names
+    sizes = {"input_box": (m, system.input_names), "safe": (n, names), "goal": (n, names)}
+    for key, (dim, nm) in sizes.items():
+        _box_check(getattr(s, key), dim, key, nm)
+    for i, b in enumerate(s.unsafe):
+        _box_check(b, n, f"unsafe[{i}]", names)
+    if len(s.x0) != n:
+        raise ScenarioError(
+            f"x0 has {len(s.x0)} components, the system needs {n} ({', '.join(names)})"
+        )
+
+    # U inside the system's own input box
+    own = system.input_box
+    out = [
+        f"{system.input_names[i]}: [{s.input_box.lo[i]!r}, {s.input_box.hi[i]!r}] "
+        f"not in [{own.lo[i]!r}, {own.hi[i]!r}]"
+        for i in range(m)
+        if s.input_box.lo[i] < own.lo[i] or s.input_box.hi[i] > own.hi[i]
+    ]
+    if out:
+        raise ScenarioError(
+            f"input_box leaves the system's input box (set by system_params "
+            f"{s.system_params!r}) in {'; '.join(out)}"
+        )
+
+    # start state
+    x0 = np.array(s.x0)
+    out = [
+        f"x0{_name(names, i)} = {x0[i]!r} not in [{s.safe.lo[i]!r}, {s.safe.hi[i]!r}]"
+        for i in range(n)
+        if not s.safe.lo[i] <= x0[i] <= s.safe.hi[i]
+    ]
+    if out:
+        raise ScenarioError(f"x0 lies outside the safe box: {'; '.join(out)}")
+    for i, b in enumerate(s.unsafe):
+        if b.contains(x0):
+            raise ScenarioError(f"x0 = {list(s.x0)} lies in unsafe[{i}] = {b!r}")
+        if np.all(s.safe.lo < b.hi) and np.all(b.lo < s.safe.hi):
+            raise ScenarioError(f"the safe box {s.safe!r} overlaps unsafe[{i}] = {b!r}")
+
+    # goal
+    for i, b in enumerate(s.unsafe):
+        if b.contains(s.goal):
+            raise ScenarioError(f"the goal box {s.goal!r} lies inside unsafe[{i}] = {b!r}")
+    meeting = [b for b in s.unsafe if b.intersects(s.goal)]
+    if meeting and _uncovered_point(s.goal, meeting) is None:
+        raise ScenarioError(
+            f"the goal box {s.goal!r} has no point outside the union of the unsafe boxes"
+        )
+
+    # GP
+    q = len(system.gp_inputs)
+    gp_names = tuple(names[j] for j in system.gp_inputs)
+    if s.gp.q != q:
+        raise ScenarioError(
+            f"gp.domain_lo / gp.domain_hi have {s.gp.q} components; the {s.system}'s GP "
+            f"inputs are {q} ({', '.join(gp_names)})"
+        )
+    for i, z in enumerate(s.initial_observations):
+        if len(z) != q:
+            raise ScenarioError(
+                f"initial_observations[{i}] = {list(z)} has {len(z)} components; the GP "
+                f"inputs are {q} ({', '.join(gp_names)})"
+            )
+    dom = s.gp.domain
+    if not dom.contains(x0[list(system.gp_inputs)]):
+        warnings.warn(
+            f"scenario {s.name!r}: x0's GP inputs {x0[list(system.gp_inputs)].tolist()} "
+            f"lie outside the GP domain {dom!r}",
+            stacklevel=3,
+        )
+    if not dom.contains(s.goal.project(system.gp_inputs)):
+        warnings.warn(
+            f"scenario {s.name!r}: the goal box's GP inputs leave the GP domain {dom!r}",
+            stacklevel=3,
+        )
+
+    # cost and planner
+    _check_indices(s.cost.goal_dims, n, "cost.goal_dims")
+    _check_indices(s.cost.explore_dims, n, "cost.explore_dims")
+    if s.cost.altitude_index >= n:
+        raise ScenarioError(
+            f"cost.altitude_index = {s.cost.altitude_index} is outside the state (n = {n})"
+        )
+    if s.planner.residual is not None and len(s.planner.residual) != n:
+        raise ScenarioError(
+            f"planner.residual has {len(s.planner.residual)} components, the state {n}"
+        )
+
+    # plant, truth, scene
+    if (s.system, s.plant) not in _TRUTH_USE[s.truth]:
+        ok = sorted(t for t, use in _TRUTH_USE.items() if (s.system, s.plant) in use)
+        raise ScenarioError(
+            f"truth = {s.truth!r} does not serve the {s.system} on the {s.plant!r} plant; "
+            f"use one of {ok}"
+        )
+    if (s.truth == "random_wind") != (s.truth_seed is not None):
+        raise ScenarioError(
+            "truth = 'random_wind' needs truth_seed"
+            if s.truth == "random_wind"
+            else f"truth_seed = {s.truth_seed} is only used by truth = 'random_wind', "
+            f"not {s.truth!r}"
+        )
+    if s.plant != "mujoco":
+        for key in ("scene", "physics_dt"):
+            if getattr(s, key) is not None:
+                raise ScenarioError(
+                    f"{key} = {getattr(s, key)!r} is only used by the 'mujoco' plant, "
+                    f"not {s.plant!r}"
+                )
+    if s.physics_dt is not None:
+        ratio = s.h / s.physics_dt
+        k = round(ratio)
+        if k < 1 or abs(ratio - k) > _DT_RTOL * ratio:
+            raise ScenarioError(
+                f"h = {s.h!r} is not a whole multiple of physics_dt = {s.physics_dt!r} "
+                f"(ratio {ratio!r})"
+            )
+
+
+# ---------------------------------------------------------------------------------------
+# Dict / TOML form
+# ---------------------------------------------------------------------------------------
+
+_TOP_REQUIRED = (
+    "name", "system", "plant", "truth", "h", "horizon", "substeps", "max_steps",
+    "x0", "safe", "goal", "gp", "initial_observations", "cost",
+)  # fmt: skip
+_TOP_OPTIONAL = (
+    "description", "units", "system_params", "truth_seed", "scene", "physics_dt",
+    "seed", "input_box", "unsafe", "planner",
+)  # fmt: skip
+_GP_REQUIRED = ("sigma_f", "length_scale", "sigma_n", "domain_lo", "domain_hi")
+_GP_OPTIONAL = ("beta", "bound", "cells")
+_COST_REQUIRED = ("explore",)
+_COST_OPTIONAL = ("goal_dims", "explore_dims", "alpha", "altitude_index")
+_PLANNER_OPTIONAL = ("candidates", "iterations", "elite", "integrator", "residual")
+
+
+def _unknown_key_message(
+    path: str, key: str, known: list[str] | tuple[str, ...], where: str
+) -> str:
+    hint = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+    tip = f"did you mean {hint[0]!r}?" if hint else f"known keys: {sorted(known)}"
+    return f"unknown key {path!r} in {where}; {tip}"
+
+
+def _table(value: Any, path: str, required: tuple[str, ...], optional: tuple[str, ...]) -> dict:
+    if not isinstance(value, dict):
+        raise ScenarioTypeError(f"{path} must be a table, got {type(value).__name__} {value!r}")
+    prefix = f"{path}." if path else ""
+    known = required + optional
+    for key in value:
+        if key not in known:
+            raise ScenarioError(
+                _unknown_key_message(prefix + key, key, known, path or "the top level")
+            )
+    missing = [k for k in required if k not in value]
+    if missing:
+        raise ScenarioError(
+            f"missing required key(s) {[prefix + k for k in missing]} in {path or 'the top level'}"
+        )
+    return value
+
+
+def _parse_box(value: Any, path: str, names: tuple[str, ...]) -> Box:
+    t = _table(value, path, ("lo", "hi"), ())
+    lo = _vector(t["lo"], f"{path}.lo", finite=False)
+    hi = _vector(t["hi"], f"{path}.hi", finite=False)
+    n = len(names)
+    for key, v in (("lo", lo), ("hi", hi)):
+        if len(v) != n:
+            raise ScenarioError(
+                f"{path}.{key} has {len(v)} components, needs {n} ({', '.join(names)})"
+            )
+    bad = [
+        f"{path}.lo{_name(names, i)} = {a!r} > hi = {b!r}"
+        for i, (a, b) in enumerate(zip(lo, hi))
+        if a > b
+    ]
+    if bad:
+        raise ScenarioError(f"{path} is inverted: {'; '.join(bad)}")
+    return Box(lo, hi)
+
+
+def _parse_unsafe(value: Any, path: str, names: tuple[str, ...]) -> Box:
+    n = len(names)
+    t = _table(value, path, ("lo", "hi"), ("dims",))
+    dims = _indices(t["dims"], f"{path}.dims") if "dims" in t else tuple(range(n))
+    _check_indices(dims, n, f"{path}.dims")
+    sub = _parse_box({"lo": t["lo"], "hi": t["hi"]}, path, tuple(names[i] for i in dims))
+    lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    lo[list(dims)], hi[list(dims)] = sub.lo, sub.hi
+    return Box(lo, hi)
+
+
+def scenario_from_dict(data: dict) -> Scenario:
+    """Build and validate a scenario from its plain-data (TOML) form.
+
+    Parameters
+    ----------
+    data : dict
+        The parsed TOML document: keys as in ``docs/scenario_schema.md``; unsafe boxes
+        as ``{"dims": [...], "lo": [...], "hi": [...]}`` on a subset of the state; numbers
+        may be strings such as ``"2pi"`` or ``"-inf"`` (:func:`parse_number`).
+
+    Raises
+    ------
+    ScenarioError
+        On an unknown key (naming it and the closest known one), a missing key, a wrong
+        type or any check of :func:`validate`.
+    """
+    d = _table(data, "", _TOP_REQUIRED, _TOP_OPTIONAL)
+    system = _str(d["system"], "system", tuple(SYSTEMS))
+    params = d.get("system_params", {})
+    if not isinstance(params, dict):
+        raise ScenarioTypeError(f"system_params must be a table, got {type(params).__name__}")
+    params = _system_params(system, params)
+    try:
+        sys_obj = make_system(system, **params)
+    except (ValueError, TypeError) as exc:
+        raise ScenarioError(f"system_params = {params!r} are invalid: {exc}") from exc
+    names, q = sys_obj.state_names, len(sys_obj.gp_inputs)
+
+    gp = dict(_table(d["gp"], "gp", _GP_REQUIRED, _GP_OPTIONAL))
+    if isinstance(gp.get("cells"), int) and not isinstance(gp["cells"], bool):
+        gp["cells"] = (gp["cells"],) * q
+    cost = _table(d["cost"], "cost", _COST_REQUIRED, _COST_OPTIONAL)
+    planner = _table(d.get("planner", {}), "planner", (), _PLANNER_OPTIONAL)
+    obs = []
+    for i, z in enumerate(_seq(d["initial_observations"], "initial_observations")):
+        # a scalar is a 1-vector (the quadrotor's single GP input z)
+        obs.append([z] if isinstance(z, (int, float, str)) and q == 1 else z)
+    input_box = (
+        _parse_box(d["input_box"], "input_box", sys_obj.input_names)
+        if "input_box" in d
+        else sys_obj.input_box
+    )
+    kwargs = {
+        k: d[k]
+        for k in _TOP_REQUIRED + _TOP_OPTIONAL
+        if k in d and k not in ("gp", "cost", "planner", "safe", "goal", "unsafe", "input_box")
+    }
+    kwargs.update(
+        system_params=params,
+        initial_observations=obs,
+        input_box=input_box,
+        safe=_parse_box(d["safe"], "safe", names),
+        goal=_parse_box(d["goal"], "goal", names),
+        unsafe=tuple(
+            _parse_unsafe(b, f"unsafe[{i}]", names)
+            for i, b in enumerate(_seq(d.get("unsafe", []), "unsafe"))
+        ),
+        gp=GPConfig(**gp),
+        cost=CostConfig(**cost),
+        planner=PlannerConfig(**planner),
+    )
+    return Scenario(**kwargs)
+
+
+def _num_out(x: float) -> float | str:
+    return x if math.isfinite(x) else ("inf" if x > 0 else "-inf")
+
+
+def _box_out(b: Box, dims: list[int] | None = None) -> dict:
+    idx = list(range(b.dim)) if dims is None else dims
+    return {
+        "lo": [_num_out(float(b.lo[i])) for i in idx],
+        "hi": [_num_out(float(b.hi[i])) for i in idx],
+    }
+
+
+def scenario_to_dict(s: Scenario) -> dict:
+    """The plain-data (TOML) form of a scenario: JSON-safe, every field explicit.
+
+    Infinite numbers become the strings ``"inf"`` / ``"-inf"``, None fields are omitted,
+    unsafe boxes are given on their constrained components. ``scenario_from_dict``
+    inverts it exactly.
+    """
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(s):
+        v = getattr(s, f.name)
+        if v is None:
+            continue
+        if f.name in ("input_box", "safe", "goal"):
+            v = _box_out(v)
+        elif f.name == "unsafe":
+            v = [
+                {"dims": dims, **_box_out(b, dims)}
+                for b in v
+                for dims in [[i for i in range(b.dim) if (b.lo[i], b.hi[i]) != (-np.inf, np.inf)]]
+            ]
+        elif f.name in ("gp", "cost", "planner"):
+            sub = {g.name: getattr(v, g.name) for g in dataclasses.fields(v)}
+            v = {k: list(x) if isinstance(x, tuple) else x for k, x in sub.items() if x is not None}
+        elif f.name == "x0":
+            v = list(v)
+        elif f.name == "initial_observations":
+            v = [list(z) for z in v]
+        elif f.name == "system_params":
+            v = dict(v)
+        out[f.name] = v
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# TOML writing (the subset this schema uses)
+# ---------------------------------------------------------------------------------------
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ScenarioTypeError(f"cannot write {type(v).__name__} {v!r} to TOML")
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """A TOML document of the scenario that :func:`load_scenario` reads back equal."""
+    d = scenario_to_dict(s)
+    lines = [
+        f"{k} = {_toml_value(v)}"
+        for k, v in d.items()
+        if not isinstance(v, dict) and k != "unsafe"
+    ]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    for b in d["unsafe"]:
+        lines += ["", "[[unsafe]]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in b.items()]
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped in ``safemm/scenarios`` (sorted)."""
+    root = resources.files("safemm") / "scenarios"
+    return sorted(p.name[: -len(".toml")] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(path_or_name: str | Path) -> Scenario:
+    """Load and validate a scenario: a built-in name (``"car_paper"``) or a TOML path.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the argument is neither a built-in name nor an existing file (naming it, the
+        built-ins and the closest one).
+    ScenarioError
+        If the file is not valid TOML or not a valid scenario; the message starts with
+        the file.
+    """
+    if isinstance(path_or_name, str) and path_or_name in builtin_scenarios():
+        res = resources.files("safemm") / "scenarios" / f"{path_or_name}.toml"
+        text, where = res.read_text(encoding="utf-8"), f"built-in scenario {path_or_name!r}"
+    else:
+        if not isinstance(path_or_name, (str, Path)):
+            raise TypeError(
+                f"load_scenario takes a name or a path, got {type(path_or_name).__name__}"
+            )
+        path = Path(path_or_name)
+        if not path.is_file():
+            names = builtin_scenarios()
+            hint = difflib.get_close_matches(str(path_or_name), names, n=1)
+            tip = f"; did you mean {hint[0]!r}?" if hint else ""
+            raise FileNotFoundError(
+                f"no scenario file {str(path)!r} (resolved: {path.resolve()}) and no "
+                f"built-in scenario of that name; built-ins: {names}{tip}"
+            )
+        text, where = path.read_text(encoding="utf-8"), str(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{where}: not valid TOML: {exc}") from exc
+    try:
+        return scenario_from_dict(data)
+    except ScenarioError as exc:
+        raise type(exc)(f"{where}: {exc}") from exc
