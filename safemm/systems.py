@@ -176,15 +176,13 @@ class KinematicBicycle(_Dims):
         x, u, w = np.asarray(x, float), np.asarray(u, float), np.asarray(w, float)
         psi, v = x[..., 2], x[..., 3]
         a, beta = u[..., 0], self.slip(u[..., 1])
-        return np.stack(
-            [
-                v * np.cos(psi + beta),
-                v * np.sin(psi + beta),
-                v / self.params.l_r * np.sin(beta),
-                (1.0 - w[..., 0]) * a,
-            ],
-            axis=-1,
-        )
+        out = [
+            v * np.cos(psi + beta),
+            v * np.sin(psi + beta),
+            v / self.params.l_r * np.sin(beta),
+            (1.0 - w[..., 0]) * a,
+        ]
+        return np.stack(np.broadcast_arrays(*out), axis=-1)
 
     def d(self, x, u, w, xh, wh):
         """Decomposition of eq. (16).
