@@ -1,0 +1,178 @@
+"""Logging of closed-loop runs: rerun (live or ``.rrd``), MCAP (Foxglove) and MCAP replay.
+
+The loggers implement :class:`safemm.records.RunLogger`. Library code never sets up a
+rerun recording itself: the caller creates the :class:`rerun.RecordingStream` and passes it
+to :class:`RerunLogger`. :func:`start_rerun` is the one place where a recording gets its
+sinks (file, gRPC connection, served web viewer); it is meant for the command line and the
+simulation scripts, not for library code::
+
+    parser = argparse.ArgumentParser()
+    add_logging_args(parser)
+    args = parser.parse_args()
+    loggers = []
+    if not args.no_rrd or args.serve or args.connect:
+        loggers.append(RerunLogger(start_rerun(args, "safemm-car", default_blueprint(info)), frames=args.frames))
+    if not args.no_mcap:
+        loggers.append(McapLogger(args.mcap or default_mcap_path("car"), frames=args.frames))
+    logger = MultiLogger(loggers)
+    try:
+        logger.begin(info, gp0)
+        ...
+    finally:
+        logger.end(summary)
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+from collections.abc import Iterable
+from pathlib import Path
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+from safemm.logging.blueprint import default_blueprint
+from safemm.logging.mcap_log import McapLogger
+from safemm.logging.replay import replay
+from safemm.logging.rerun_log import RerunLogger
+from safemm.records import GPSnapshot, RunInfo, RunLogger, StepRecord
+
+__all__ = [
+    "RerunLogger",
+    "McapLogger",
+    "MultiLogger",
+    "default_blueprint",
+    "replay",
+    "add_logging_args",
+    "start_rerun",
+    "default_rrd_path",
+    "default_mcap_path",
+    "LOG_DIR",
+]
+
+LOG_DIR = Path("logs")
+"""Folder of the default log files (relative to the working directory)."""
+
+
+def _stamp() -> str:
+    return time.strftime("%Y%m%d-%H%M%S")
+
+
+def default_rrd_path(app_id: str) -> Path:
+    """``logs/<app_id>-<timestamp>.rrd``; creates ``logs/``."""
+    LOG_DIR.mkdir(parents=True, exist_ok=True)
+    return LOG_DIR / f"{app_id}-{_stamp()}.rrd"
+
+
+def default_mcap_path(name: str) -> Path:
+    """``logs/<name>-<timestamp>.mcap``; creates ``logs/``."""
+    LOG_DIR.mkdir(parents=True, exist_ok=True)
+    return LOG_DIR / f"{name}-{_stamp()}.mcap"
+
+
+class MultiLogger:
+    """Fan a run out to several :class:`~safemm.records.RunLogger`.
+
+    ``begin`` and ``log_step`` stop at the first failing logger and re-raise; ``end``
+    calls every logger's ``end`` even if some fail, then re-raises the first failure.
+
+    Parameters
+    ----------
+    loggers : iterable of RunLogger
+    """
+
+    def __init__(self, loggers: Iterable[RunLogger]) -> None:
+        self.loggers = list(loggers)
+        for lg in self.loggers:
+            if not all(callable(getattr(lg, name, None)) for name in ("begin", "log_step", "end")):
+                raise TypeError(f"{lg!r} is not a RunLogger (needs begin, log_step, end)")
+
+    def begin(self, info: RunInfo, gp: GPSnapshot | None) -> None:
+        for lg in self.loggers:
+            lg.begin(info, gp)
+
+    def log_step(self, record: StepRecord, gp: GPSnapshot | None) -> None:
+        for lg in self.loggers:
+            lg.log_step(record, gp)
+
+    def end(self, summary: dict) -> None:
+        first: BaseException | None = None
+        for lg in self.loggers:
+            try:
+                lg.end(summary)
+            except BaseException as exc:  # noqa: BLE001 - every logger must get its end()
+                if first is None:
+                    first = exc
+                else:
+                    warnings.warn(f"{type(lg).__name__}.end failed too: {exc!r}", stacklevel=2)
+        if first is not None:
+            raise first
+
+
+def add_logging_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the logging flags to ``parser`` and return it.
+
+    ``--rrd PATH`` (default ``logs/<app>-<timestamp>.rrd``), ``--serve`` (serve a web
+    viewer instead of writing the file), ``--connect [ADDR]`` (stream to a running viewer,
+    default its standard address), ``--mcap PATH`` (default
+    ``logs/<name>-<timestamp>.mcap``), ``--no-mcap``, ``--no-rrd``, ``--frames/--no-frames``
+    (camera frames of MuJoCo plants, on by default).
+    """
+    g = parser.add_argument_group("logging")
+    g.add_argument("--rrd", type=Path, default=None, metavar="PATH", help="rerun file (default logs/<app>-<timestamp>.rrd)")
+    g.add_argument("--serve", action="store_true", help="serve a rerun web viewer instead of writing the .rrd")
+    g.add_argument("--connect", nargs="?", const="default", default=None, metavar="ADDR",
+                   help="stream to a running rerun viewer (default address if ADDR is omitted)")
+    g.add_argument("--mcap", type=Path, default=None, metavar="PATH", help="MCAP file (default logs/<name>-<timestamp>.mcap)")
+    g.add_argument("--no-mcap", action="store_true", help="do not write the MCAP file")
+    g.add_argument("--no-rrd", action="store_true", help="do not write the .rrd file")
+    g.add_argument("--frames", action=argparse.BooleanOptionalAction, default=True, help="log MuJoCo camera frames")
+    return parser
+
+
+def start_rerun(args: argparse.Namespace, app_id: str, blueprint: rrb.BlueprintLike | None) -> rr.RecordingStream:
+    """Create the run's recording and give it its sinks from ``args``.
+
+    This is the only function of the package that sets up rerun sinks; library code takes
+    a :class:`rerun.RecordingStream` instead. ``--serve`` serves a web viewer (gRPC + web,
+    no file); otherwise the recording goes to ``--rrd`` (default
+    ``logs/<app_id>-<timestamp>.rrd``) unless ``--no-rrd``, and also to the viewer at
+    ``--connect``. With no sink at all the returned recording is disabled.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed with :func:`add_logging_args`.
+    app_id : str
+        Rerun application id, also the default file stem.
+    blueprint : rerun blueprint or None
+        Default layout sent with the recording.
+
+    Returns
+    -------
+    rerun.RecordingStream
+        With the path of the file (if any) in its attribute-free form: see
+        ``args.rrd``, which is filled in with the default path when it was ``None``.
+    """
+    if not isinstance(app_id, str) or not app_id:
+        raise ValueError(f"app_id must be a non-empty string, got {app_id!r}")
+    if args.serve:
+        rec = rr.RecordingStream(app_id)
+        url = rec.serve_grpc(default_blueprint=blueprint)
+        rr.serve_web_viewer(connect_to=url, open_browser=False)
+        return rec
+    sinks: list = []
+    if not args.no_rrd:
+        if args.rrd is None:
+            args.rrd = default_rrd_path(app_id)
+        Path(args.rrd).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(args.rrd)))
+    if args.connect is not None:
+        sinks.append(rr.GrpcSink() if args.connect == "default" else rr.GrpcSink(args.connect))
+    if not sinks:
+        return rr.RecordingStream(app_id, default_enabled=False)
+    rec = rr.RecordingStream(app_id)
+    rec.set_sinks(*sinks, default_blueprint=blueprint)
+    return rec

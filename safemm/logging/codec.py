@@ -1,0 +1,329 @@
+"""Plain-JSON encoding of the run vocabulary (:mod:`safemm.records`) for MCAP channels.
+
+Every record the loggers write can be rebuilt exactly: ``record_from_json(record_to_json(r))``
+equals ``r`` up to the camera frame (frames travel as compressed images on their own
+channel). Non-finite floats, which JSON cannot hold, are written as the strings ``"inf"``,
+``"-inf"`` and ``"nan"`` (unsafe boxes have infinite free components).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from safemm.box import Box
+from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
+
+__all__ = [
+    "encode_array",
+    "decode_array",
+    "info_to_json",
+    "info_from_json",
+    "record_to_json",
+    "record_from_json",
+    "gp_to_json",
+    "gp_from_json",
+    "jsonable",
+    "NUMBER",
+    "ARRAY",
+    "INFO_SCHEMA",
+    "RECORD_SCHEMA",
+    "GP_SCHEMA",
+]
+
+_NONFINITE = {"inf": math.inf, "-inf": -math.inf, "nan": math.nan}
+
+NUMBER: dict = {"type": ["number", "string"], "description": "a float; 'inf', '-inf', 'nan' if not finite"}
+"""JSON schema of a float as written by :func:`encode_array`."""
+ARRAY: dict = {"type": ["array", "null"], "description": "nested lists of floats (row-major)"}
+"""JSON schema of an array as written by :func:`encode_array`."""
+
+
+def _enc_float(v: float) -> float | str:
+    if math.isfinite(v):
+        return float(v)
+    if math.isnan(v):
+        return "nan"
+    return "inf" if v > 0 else "-inf"
+
+
+def _dec_float(v: Any) -> float:
+    if isinstance(v, str):
+        if v not in _NONFINITE:
+            raise ValueError(f"not an encoded float: {v!r}")
+        return _NONFINITE[v]
+    return float(v)
+
+
+def encode_array(a: Any) -> Any:
+    """Return ``a`` as nested lists of JSON-safe floats, or ``None`` for ``None``.
+
+    Parameters
+    ----------
+    a : array_like or None
+        Any float array (shape kept as nesting).
+    """
+    if a is None:
+        return None
+    arr = np.asarray(a, dtype=float)
+    if arr.ndim == 0:
+        return _enc_float(float(arr))
+    if np.all(np.isfinite(arr)):
+        return arr.tolist()
+    return [encode_array(row) for row in arr] if arr.ndim > 1 else [_enc_float(v) for v in arr.tolist()]
+
+
+def decode_array(v: Any, ndim: int | None = None) -> np.ndarray | None:
+    """Inverse of :func:`encode_array`.
+
+    Parameters
+    ----------
+    v : nested lists or None
+    ndim : int, optional
+        Expected number of dimensions; an empty list decodes to shape ``(0,) * ndim``.
+    """
+    if v is None:
+        return None
+    if isinstance(v, list) and len(v) == 0:
+        return np.zeros((0,) * (ndim or 1))
+
+    def conv(x: Any) -> Any:
+        return [conv(y) for y in x] if isinstance(x, list) else _dec_float(x)
+
+    out = np.array(conv(v), dtype=float)
+    if ndim is not None and out.ndim != ndim:
+        raise ValueError(f"decoded array has {out.ndim} dimension(s), expected {ndim}: shape {out.shape}")
+    return out
+
+
+def jsonable(value: Any) -> Any:
+    """Deep-convert ``value`` (dicts, lists, tuples, numpy scalars and arrays, Boxes,
+    non-finite floats) into plain JSON data."""
+    if isinstance(value, Box):
+        return {"lo": encode_array(value.lo), "hi": encode_array(value.hi)}
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return encode_array(value)
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return _enc_float(float(value))
+    if value is None or isinstance(value, str):
+        return value
+    return str(value)
+
+
+def _box_to(b: Box) -> dict:
+    return {"lo": encode_array(b.lo), "hi": encode_array(b.hi)}
+
+
+def _box_from(d: dict) -> Box:
+    return Box(decode_array(d["lo"], 1), decode_array(d["hi"], 1))
+
+
+_BOX_SCHEMA = {"type": "object", "properties": {"lo": ARRAY, "hi": ARRAY}, "required": ["lo", "hi"]}
+
+INFO_SCHEMA: dict = {
+    "title": "safemm.RunInfo",
+    "type": "object",
+    "properties": {
+        "scenario": {"type": "string"},
+        "plant": {"type": "string"},
+        "system": {"type": "string"},
+        "state_names": {"type": "array", "items": {"type": "string"}},
+        "state_units": {"type": "array", "items": {"type": "string"}},
+        "input_names": {"type": "array", "items": {"type": "string"}},
+        "input_units": {"type": "array", "items": {"type": "string"}},
+        "disturbance_names": {"type": "array", "items": {"type": "string"}},
+        "gp_inputs": {"type": "array", "items": {"type": "integer"}},
+        "h": {"type": "number", "description": "control step (s)"},
+        "horizon": {"type": "integer"},
+        "substeps": {"type": "integer"},
+        "safe": _BOX_SCHEMA,
+        "goal": _BOX_SCHEMA,
+        "unsafe": {"type": "array", "items": _BOX_SCHEMA},
+        "input_box": _BOX_SCHEMA,
+        "x0": ARRAY,
+        "beta": {"type": "number"},
+        "plane": {"type": "array", "items": {"type": "integer"}},
+        "extra_planes": {"type": "array", "items": {"type": "array", "items": {"type": "integer"}}},
+        "config": {"type": "object"},
+        "mjcf_path": {"type": ["string", "null"]},
+    },
+    "required": ["scenario", "system", "state_names", "h", "safe", "goal", "unsafe", "plane"],
+}
+"""JSON schema of :func:`info_to_json` output."""
+
+
+def info_to_json(info: RunInfo) -> dict:
+    """Encode a :class:`~safemm.records.RunInfo` as plain JSON data."""
+    return {
+        "scenario": info.scenario,
+        "plant": info.plant,
+        "system": info.system,
+        "state_names": list(info.state_names),
+        "state_units": list(info.state_units),
+        "input_names": list(info.input_names),
+        "input_units": list(info.input_units),
+        "disturbance_names": list(info.disturbance_names),
+        "gp_inputs": [int(i) for i in info.gp_inputs],
+        "h": float(info.h),
+        "horizon": int(info.horizon),
+        "substeps": int(info.substeps),
+        "safe": _box_to(info.safe),
+        "goal": _box_to(info.goal),
+        "unsafe": [_box_to(b) for b in info.unsafe],
+        "input_box": _box_to(info.input_box),
+        "x0": encode_array(info.x0),
+        "beta": float(info.beta),
+        "plane": [int(i) for i in info.plane],
+        "extra_planes": [[int(i) for i in pl] for pl in info.extra_planes],
+        "config": jsonable(info.config),
+        "mjcf_path": info.mjcf_path,
+    }
+
+
+def info_from_json(d: dict) -> RunInfo:
+    """Rebuild a :class:`~safemm.records.RunInfo` from :func:`info_to_json` output."""
+    return RunInfo(
+        scenario=d["scenario"],
+        plant=d["plant"],
+        system=d["system"],
+        state_names=tuple(d["state_names"]),
+        state_units=tuple(d["state_units"]),
+        input_names=tuple(d["input_names"]),
+        input_units=tuple(d["input_units"]),
+        disturbance_names=tuple(d["disturbance_names"]),
+        gp_inputs=tuple(int(i) for i in d["gp_inputs"]),
+        h=float(d["h"]),
+        horizon=int(d["horizon"]),
+        substeps=int(d["substeps"]),
+        safe=_box_from(d["safe"]),
+        goal=_box_from(d["goal"]),
+        unsafe=tuple(_box_from(b) for b in d["unsafe"]),
+        input_box=_box_from(d["input_box"]),
+        x0=decode_array(d["x0"], 1),
+        beta=float(d["beta"]),
+        plane=(int(d["plane"][0]), int(d["plane"][1])),
+        extra_planes=tuple((int(a), int(b)) for a, b in d.get("extra_planes", ())),
+        config=d.get("config", {}),
+        mjcf_path=d.get("mjcf_path"),
+    )
+
+
+_REC_ARRAYS_1D = ("x", "u", "predicted_lo", "predicted_hi", "x_next", "observation_z", "observation_w")
+_REC_ARRAYS_2D = ("plan_inputs", "tube_lo", "tube_hi", "enc_lo", "enc_hi", "plant_path")
+
+RECORD_SCHEMA: dict = {
+    "title": "safemm.StepRecord",
+    "type": "object",
+    "properties": {
+        "k": {"type": "integer"},
+        "t": {"type": "number", "description": "time at the step start (s)"},
+        "mode": {"type": "string", "enum": list(MODES)},
+        **{name: ARRAY for name in _REC_ARRAYS_1D + _REC_ARRAYS_2D},
+        "contained": {"type": "boolean"},
+        "unsafe_hit": {"type": "boolean"},
+        "gp_size": {"type": "integer"},
+        "solve_time_s": {"type": "number"},
+        "step_time_s": {"type": "number"},
+        "solver_status": {"type": "string"},
+        "cost": NUMBER,
+        "feasible": {"type": "boolean"},
+        "events": {"type": "array", "items": {"type": "string"}},
+        "has_frame": {"type": "boolean"},
+    },
+    "required": ["k", "t", "mode", "x", "u", "x_next"],
+}
+"""JSON schema of :func:`record_to_json` output."""
+
+
+def record_to_json(record: StepRecord) -> dict:
+    """Encode a :class:`~safemm.records.StepRecord` (without its frame) as JSON data.
+
+    ``has_frame`` says whether the record carried a camera frame.
+    """
+    out: dict[str, Any] = {"k": int(record.k), "t": float(record.t), "mode": record.mode}
+    for name in _REC_ARRAYS_1D + _REC_ARRAYS_2D:
+        out[name] = encode_array(getattr(record, name))
+    out.update(
+        contained=bool(record.contained),
+        unsafe_hit=bool(record.unsafe_hit),
+        gp_size=int(record.gp_size),
+        solve_time_s=float(record.solve_time_s),
+        step_time_s=float(record.step_time_s),
+        solver_status=str(record.solver_status),
+        cost=_enc_float(float(record.cost)),
+        feasible=bool(record.feasible),
+        events=list(record.events),
+        has_frame=record.frame is not None,
+    )
+    return out
+
+
+def record_from_json(d: dict, frame: np.ndarray | None = None) -> StepRecord:
+    """Rebuild a :class:`~safemm.records.StepRecord` from :func:`record_to_json` output.
+
+    Parameters
+    ----------
+    d : dict
+    frame : ndarray, shape (H, W, 3), optional
+        The camera frame, which is not part of the JSON.
+    """
+    if d.get("mode") not in MODES:
+        raise ValueError(f"record mode must be one of {MODES}, got {d.get('mode')!r}")
+    arrays = {name: decode_array(d.get(name), 1) for name in _REC_ARRAYS_1D}
+    arrays.update({name: decode_array(d.get(name), 2) for name in _REC_ARRAYS_2D})
+    return StepRecord(
+        k=int(d["k"]),
+        t=float(d["t"]),
+        mode=d["mode"],
+        contained=bool(d["contained"]),
+        unsafe_hit=bool(d["unsafe_hit"]),
+        gp_size=int(d["gp_size"]),
+        solve_time_s=float(d["solve_time_s"]),
+        step_time_s=float(d["step_time_s"]),
+        solver_status=str(d["solver_status"]),
+        cost=_dec_float(d["cost"]),
+        feasible=bool(d["feasible"]),
+        events=tuple(d.get("events", ())),
+        frame=frame,
+        **arrays,
+    )
+
+
+_GP_ARRAYS_2D = ("grid", "mean", "sd", "truth", "z_obs", "w_obs", "bound_boxes_lo", "bound_boxes_hi", "bound_w_lo", "bound_w_hi")
+
+GP_SCHEMA: dict = {
+    "title": "safemm.GPSnapshot",
+    "type": "object",
+    "properties": {
+        "grid_shape": {"type": "array", "items": {"type": "integer"}},
+        "beta": {"type": "number"},
+        "after_step": {"type": "integer", "description": "step whose update produced it; -1 before the first"},
+        **{name: ARRAY for name in _GP_ARRAYS_2D},
+    },
+    "required": ["grid", "grid_shape", "mean", "sd", "beta", "z_obs", "w_obs"],
+}
+"""JSON schema of :func:`gp_to_json` output."""
+
+
+def gp_to_json(gp: GPSnapshot) -> dict:
+    """Encode a :class:`~safemm.records.GPSnapshot` as JSON data."""
+    out: dict[str, Any] = {"grid_shape": [int(s) for s in gp.grid_shape], "beta": float(gp.beta)}
+    for name in _GP_ARRAYS_2D:
+        out[name] = encode_array(getattr(gp, name))
+    return out
+
+
+def gp_from_json(d: dict) -> GPSnapshot:
+    """Rebuild a :class:`~safemm.records.GPSnapshot` from :func:`gp_to_json` output."""
+    arrays = {name: decode_array(d.get(name), 2) for name in _GP_ARRAYS_2D}
+    return GPSnapshot(grid_shape=tuple(int(s) for s in d["grid_shape"]), beta=float(d["beta"]), **arrays)

@@ -1,0 +1,400 @@
+"""Log a closed-loop run to an MCAP file with Foxglove-native messages (:class:`McapLogger`).
+
+Topics (``log_time`` = wall-clock start of the run + simulated time):
+
+=================  =========================  =============================================
+topic              schema                     content
+=================  =========================  =============================================
+/run/info          safemm.RunInfo (JSON)      the run's static description, once
+/run/record        safemm.StepRecord (JSON)   every step, enough to rebuild it (replay)
+/run/gp            safemm.GPSnapshot (JSON)   GP after begin (``after_step = -1``) and steps
+/state             safemm.State (JSON)        ``k``, ``t`` and one field per state
+/input             safemm.Input (JSON)        ``k``, ``t`` and one field per input
+/telemetry         safemm.Telemetry (JSON)    mode, planning time, containment, GP size
+/scene/static      foxglove.SceneUpdate       safe, goal and unsafe boxes (main plane)
+/scene/plan        foxglove.SceneUpdate       plan tube, enclosures, predicted box
+/scene/path        foxglove.SceneUpdate       the plant's trajectory (LinePrimitive)
+/tf                foxglove.FrameTransform    ``world`` -> ``plant`` on the main plane
+/log               foxglove.Log               events and mode changes
+/camera            foxglove.CompressedImage   MuJoCo frames (JPEG)
+=================  =========================  =============================================
+
+The 3-D scene shows the main plane ``RunInfo.plane`` as ``(x, y)`` with ``z = 0``; boxes
+are cubes 2 % of the plane's extent thick, infinite components clipped to the plane's
+extent for drawing. Metadata records: ``scenario`` (RunInfo.config as JSON), ``run``,
+``versions`` (safemm, numpy, mujoco, rerun-sdk, mcap, foxglove-sdk) and, written by
+:meth:`McapLogger.end`, ``summary``. The MJCF scene and every file it includes are
+attachments. The writer flushes at least once a second, so a killed run loses at most the
+last second.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+import warnings
+import xml.etree.ElementTree as ET
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import BinaryIO
+
+import foxglove
+import numpy as np
+from foxglove import channels as fch
+from foxglove import messages as fm
+
+from safemm.logging import codec
+from safemm.logging.rerun_log import MODE_COLORS, plane_extent
+from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
+
+__all__ = ["McapLogger", "package_versions", "mjcf_files", "TOPICS"]
+
+TOPICS = {
+    "info": "/run/info",
+    "record": "/run/record",
+    "gp": "/run/gp",
+    "state": "/state",
+    "input": "/input",
+    "telemetry": "/telemetry",
+    "static": "/scene/static",
+    "plan": "/scene/plan",
+    "path": "/scene/path",
+    "tf": "/tf",
+    "log": "/log",
+    "camera": "/camera",
+}
+"""Topic of each channel."""
+
+FLUSH_PERIOD_S = 1.0
+"""Longest wall time between two flushes (s)."""
+
+_VERSIONED = ("safemm", "numpy", "mujoco", "rerun-sdk", "mcap", "foxglove-sdk")
+
+
+def package_versions() -> dict[str, str]:
+    """Installed versions of the packages a run depends on (``"missing"`` if absent)."""
+    out = {}
+    for name in _VERSIONED:
+        try:
+            out[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            out[name] = "missing"
+    return out
+
+
+def mjcf_files(path: str | Path) -> list[Path]:
+    """The MJCF file ``path`` and every file it ``<include>``s, recursively, in order.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist (a missing included file only warns).
+    """
+    root = Path(path)
+    if not root.is_file():
+        raise FileNotFoundError(f"MJCF file not found: {root}")
+    seen: list[Path] = []
+
+    def visit(p: Path) -> None:
+        p = p.resolve()
+        if p in seen:
+            return
+        seen.append(p)
+        try:
+            tree = ET.parse(p)
+        except ET.ParseError as exc:
+            warnings.warn(f"cannot parse MJCF {p} for includes: {exc}", stacklevel=3)
+            return
+        for inc in tree.iter("include"):
+            f = inc.get("file")
+            if f is None:
+                continue
+            child = (p.parent / f)
+            if child.is_file():
+                visit(child)
+            else:
+                warnings.warn(f"MJCF {p} includes {f!r}, which does not exist", stacklevel=3)
+
+    visit(root)
+    return seen
+
+
+def _color(rgb: tuple[int, int, int], alpha: float) -> fm.Color:
+    return fm.Color(r=rgb[0] / 255, g=rgb[1] / 255, b=rgb[2] / 255, a=alpha)
+
+
+_IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+
+
+def _cubes(lo: np.ndarray, hi: np.ndarray, dims: list[int], ext, thick: float, z: float, color: fm.Color) -> list[fm.CubePrimitive]:
+    lo2 = np.clip(np.atleast_2d(lo)[:, dims], ext.lo, ext.hi)
+    hi2 = np.clip(np.atleast_2d(hi)[:, dims], ext.lo, ext.hi)
+    c, s = (lo2 + hi2) / 2, hi2 - lo2
+    return [
+        fm.CubePrimitive(
+            pose=fm.Pose(position=fm.Vector3(x=float(ci[0]), y=float(ci[1]), z=z), orientation=_IDENTITY),
+            size=fm.Vector3(x=float(si[0]), y=float(si[1]), z=thick),
+            color=color,
+        )
+        for ci, si in zip(c, s)
+    ]
+
+
+def _row_schema(title: str, names: tuple[str, ...], units: tuple[str, ...]) -> dict:
+    props = {"k": {"type": "integer", "description": "step index"}, "t": {"type": "number", "description": "time (s)"}}
+    props.update({n: {"type": "number", "description": u} for n, u in zip(names, units)})
+    return {"title": title, "type": "object", "properties": props, "required": ["k", "t", *names]}
+
+
+_TELEMETRY_SCHEMA = {
+    "title": "safemm.Telemetry",
+    "type": "object",
+    "properties": {
+        "k": {"type": "integer"},
+        "t": {"type": "number", "description": "time (s)"},
+        "mode": {"type": "string", "enum": list(MODES)},
+        "mode_index": {"type": "integer", "description": ", ".join(f"{i}={m}" for i, m in enumerate(MODES))},
+        "solve_time_s": {"type": "number", "description": "planning time (s)"},
+        "step_time_s": {"type": "number", "description": "whole step wall time (s)"},
+        "contained": {"type": "integer", "description": "1 if the next state is in its predicted box"},
+        "unsafe_hit": {"type": "integer"},
+        "feasible": {"type": "integer"},
+        "gp_size": {"type": "integer"},
+        "cost": codec.NUMBER,
+        "solver_status": {"type": "string"},
+    },
+}
+
+
+class McapLogger:
+    """A :class:`~safemm.records.RunLogger` writing a Foxglove-readable MCAP file.
+
+    Parameters
+    ----------
+    path : str, Path or binary file object
+        Destination; a path must not exist unless ``overwrite``; parent folders are created.
+    frames : bool
+        Write the camera frames (JPEG, quality 80).
+    overwrite : bool
+        Allow replacing an existing file.
+
+    Raises
+    ------
+    FileExistsError
+        If ``path`` exists and ``overwrite`` is false.
+    """
+
+    def __init__(self, path: str | Path | BinaryIO, frames: bool = True, overwrite: bool = False) -> None:
+        if isinstance(path, (str, Path)):
+            p = Path(path)
+            if p.exists() and not overwrite:
+                raise FileExistsError(f"MCAP file already exists: {p} (pass overwrite=True to replace it)")
+            p.parent.mkdir(parents=True, exist_ok=True)
+            target: str | BinaryIO = str(p)
+        elif hasattr(path, "write") and hasattr(path, "seek"):
+            target = path
+        else:
+            raise TypeError(f"path must be a str, Path or seekable binary file, got {type(path).__name__}")
+        self.path = path
+        self.frames = bool(frames)
+        self._ctx = foxglove.Context()
+        self._writer = foxglove.open_mcap(target, allow_overwrite=overwrite, context=self._ctx)
+        ctx = self._ctx
+        self._ch_info = foxglove.Channel(TOPICS["info"], schema=codec.INFO_SCHEMA, context=ctx)
+        self._ch_record = foxglove.Channel(TOPICS["record"], schema=codec.RECORD_SCHEMA, context=ctx)
+        self._ch_gp = foxglove.Channel(TOPICS["gp"], schema=codec.GP_SCHEMA, context=ctx)
+        self._ch_tele = foxglove.Channel(TOPICS["telemetry"], schema=_TELEMETRY_SCHEMA, context=ctx)
+        self._ch_static = fch.SceneUpdateChannel(TOPICS["static"], context=ctx)
+        self._ch_plan = fch.SceneUpdateChannel(TOPICS["plan"], context=ctx)
+        self._ch_path = fch.SceneUpdateChannel(TOPICS["path"], context=ctx)
+        self._ch_tf = fch.FrameTransformChannel(TOPICS["tf"], context=ctx)
+        self._ch_log = fch.LogChannel(TOPICS["log"], context=ctx)
+        self._ch_cam: fch.CompressedImageChannel | None = None
+        self._ch_state: foxglove.Channel | None = None
+        self._ch_input: foxglove.Channel | None = None
+        self.info: RunInfo | None = None
+        self._t0_ns = time.time_ns()
+        self._last_flush = time.monotonic()
+        self._path: list[np.ndarray] = []
+        self._mode: str | None = None
+        self._t_last = 0.0
+        self._ended = False
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _ns(self, t: float) -> int:
+        return self._t0_ns + int(round(float(t) * 1e9))
+
+    def _stamp(self, t: float) -> fm.Timestamp:
+        ns = self._ns(t)
+        return fm.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+
+    def _log(self, t: float, level: fm.LogLevel, text: str) -> None:
+        self._ch_log.log(fm.Log(timestamp=self._stamp(t), level=level, message=text, name="safemm"), log_time=self._ns(t))
+
+    def _maybe_flush(self) -> None:
+        now = time.monotonic()
+        if now - self._last_flush >= FLUSH_PERIOD_S:
+            self._writer.flush()
+            self._last_flush = now
+
+    def _geometry(self) -> tuple[list[int], object, float]:
+        info = self.info
+        dims = list(info.plane)
+        ext = plane_extent(info, info.plane)
+        return dims, ext, 0.02 * float(np.min(ext.width))
+
+    # -- RunLogger -------------------------------------------------------------------------
+    def begin(self, info: RunInfo, gp: GPSnapshot | None) -> None:
+        """Write metadata, attachments, the static scene, the start state and the first GP."""
+        if not isinstance(info, RunInfo):
+            raise TypeError(f"info must be a RunInfo, got {type(info).__name__}")
+        self.info = info
+        ctx, w = self._ctx, self._writer
+        w.write_metadata("scenario", {"config": json.dumps(codec.jsonable(info.config)), "scenario": info.scenario})
+        w.write_metadata("run", {"system": info.system, "plant": info.plant, "info": json.dumps(codec.info_to_json(info))})
+        w.write_metadata("versions", package_versions())
+        if info.mjcf_path:
+            try:
+                files = mjcf_files(info.mjcf_path)
+            except FileNotFoundError as exc:
+                warnings.warn(f"MJCF not attached: {exc}", stacklevel=2)
+                files = []
+            base = files[0].parent if files else None
+            for f in files:
+                try:
+                    name = str(f.relative_to(base))
+                except ValueError:
+                    name = str(f)
+                st = f.stat()
+                w.attach(log_time=self._t0_ns, create_time=int(st.st_mtime_ns), name=name, media_type="application/xml", data=f.read_bytes())
+        self._ch_state = foxglove.Channel(TOPICS["state"], schema=_row_schema("safemm.State", info.state_names, info.state_units), context=ctx)
+        self._ch_input = foxglove.Channel(TOPICS["input"], schema=_row_schema("safemm.Input", info.input_names, info.input_units), context=ctx)
+        if self.frames and info.plant == "mujoco":
+            self._ch_cam = fch.CompressedImageChannel(TOPICS["camera"], context=ctx)
+        self._ch_info.log(codec.info_to_json(info), log_time=self._ns(0.0))
+        dims, ext, thick = self._geometry()
+        ents = [
+            fm.SceneEntity(timestamp=self._stamp(0.0), frame_id="world", id="safe",
+                           cubes=_cubes(info.safe.lo, info.safe.hi, dims, ext, thick / 4, -thick, _color((150, 150, 150), 0.15))),
+            fm.SceneEntity(timestamp=self._stamp(0.0), frame_id="world", id="goal",
+                           cubes=_cubes(info.goal.lo, info.goal.hi, dims, ext, thick / 2, -thick / 2, _color((0, 190, 150), 0.35))),
+        ]
+        if info.unsafe:
+            lo = np.array([b.lo for b in info.unsafe])
+            hi = np.array([b.hi for b in info.unsafe])
+            ents.append(fm.SceneEntity(timestamp=self._stamp(0.0), frame_id="world", id="unsafe",
+                                       cubes=_cubes(lo, hi, dims, ext, thick, 0.0, _color((220, 40, 40), 0.6))))
+        self._ch_static.log(fm.SceneUpdate(entities=ents), log_time=self._ns(0.0))
+        x0 = np.asarray(info.x0, float)
+        self._path = [x0[dims][None]]
+        self._ch_state.log({"k": 0, "t": 0.0, **{n: float(v) for n, v in zip(info.state_names, x0)}}, log_time=self._ns(0.0))
+        self._tf(0.0, x0)
+        self._log(0.0, fm.LogLevel.Info, f"run {info.scenario} started ({info.system}, {info.plant} plant)")
+        if gp is not None:
+            self._ch_gp.log({"after_step": -1, **codec.gp_to_json(gp)}, log_time=self._ns(0.0))
+        self._writer.flush()
+        self._last_flush = time.monotonic()
+
+    def _tf(self, t: float, x: np.ndarray) -> None:
+        info = self.info
+        a, b = info.plane
+        angle = 0.0
+        for name in ("psi", "theta"):
+            if name in info.state_names:
+                angle = float(x[info.state_names.index(name)])
+                break
+        rot = fm.Quaternion(x=0.0, y=0.0, z=float(np.sin(angle / 2)), w=float(np.cos(angle / 2)))
+        self._ch_tf.log(
+            fm.FrameTransform(timestamp=self._stamp(t), parent_frame_id="world", child_frame_id="plant",
+                              translation=fm.Vector3(x=float(x[a]), y=float(x[b]), z=0.0), rotation=rot),
+            log_time=self._ns(t),
+        )
+
+    def log_step(self, record: StepRecord, gp: GPSnapshot | None) -> None:
+        """Write step ``k`` on every topic; flush if a second has passed since the last flush."""
+        if self.info is None:
+            raise RuntimeError("McapLogger.log_step called before begin()")
+        if record.mode not in MODES:
+            raise ValueError(f"record.mode must be one of {MODES}, got {record.mode!r}")
+        info, t = self.info, float(record.t)
+        ns, stamp = self._ns(t), self._stamp(t)
+        self._ch_record.log(codec.record_to_json(record), log_time=ns)
+        names_x = {n: float(v) for n, v in zip(info.state_names, np.asarray(record.x, float))}
+        self._ch_state.log({"k": int(record.k), "t": t, **names_x}, log_time=ns)
+        self._ch_input.log({"k": int(record.k), "t": t, **{n: float(v) for n, v in zip(info.input_names, np.asarray(record.u, float))}}, log_time=ns)
+        self._ch_tele.log({
+            "k": int(record.k), "t": t, "mode": record.mode, "mode_index": MODES.index(record.mode),
+            "solve_time_s": float(record.solve_time_s), "step_time_s": float(record.step_time_s),
+            "contained": int(bool(record.contained)), "unsafe_hit": int(bool(record.unsafe_hit)),
+            "feasible": int(bool(record.feasible)), "gp_size": int(record.gp_size),
+            "cost": codec.jsonable(float(record.cost)), "solver_status": str(record.solver_status),
+        }, log_time=ns)
+        dims, ext, thick = self._geometry()
+        rgb = MODE_COLORS[record.mode]
+        ents = [fm.SceneEntity(timestamp=stamp, frame_id="world", id="tube",
+                               cubes=_cubes(record.tube_lo, record.tube_hi, dims, ext, thick, thick, _color(rgb, 0.5)))]
+        if record.enc_lo is not None and record.enc_hi is not None:
+            ents.append(fm.SceneEntity(timestamp=stamp, frame_id="world", id="enclosures",
+                                       cubes=_cubes(record.enc_lo, record.enc_hi, dims, ext, thick / 2, thick / 2, _color(rgb, 0.15))))
+        ents.append(fm.SceneEntity(timestamp=stamp, frame_id="world", id="predicted",
+                                   cubes=_cubes(record.predicted_lo, record.predicted_hi, dims, ext, thick * 1.5, thick * 1.5, _color((0, 0, 0), 0.7))))
+        deletions = None if record.enc_lo is not None and record.enc_hi is not None else [fm.SceneEntityDeletion(timestamp=stamp, id="enclosures")]
+        self._ch_plan.log(fm.SceneUpdate(deletions=deletions, entities=ents), log_time=ns)
+        self._path.append(np.asarray(record.plant_path, float)[:, dims])
+        pts = np.vstack(self._path)
+        line = fm.LinePrimitive(
+            type=fm.LinePrimitiveLineType.LineStrip, thickness=2.0, scale_invariant=True,
+            points=[fm.Point3(x=float(p[0]), y=float(p[1]), z=2 * thick) for p in pts], color=_color((30, 30, 30), 1.0),
+        )
+        self._ch_path.log(fm.SceneUpdate(entities=[fm.SceneEntity(timestamp=stamp, frame_id="world", id="path", lines=[line])]), log_time=ns)
+        self._tf(t, np.asarray(record.x, float))
+        if record.mode != self._mode:
+            level = fm.LogLevel.Warning if record.mode == "fallback" else fm.LogLevel.Info
+            self._log(t, level, f"k={record.k}: mode {self._mode} -> {record.mode}")
+            self._mode = record.mode
+        for ev in record.events:
+            self._log(t, fm.LogLevel.Info, f"k={record.k}: {ev}")
+        if not record.contained:
+            self._log(t, fm.LogLevel.Warning, f"k={record.k}: next state outside its predicted box")
+        if record.unsafe_hit:
+            self._log(t, fm.LogLevel.Error, f"k={record.k}: plant entered an unsafe box")
+        if self.frames and record.frame is not None:
+            if self._ch_cam is None:
+                self._ch_cam = fch.CompressedImageChannel(TOPICS["camera"], context=self._ctx)
+            self._ch_cam.log(fm.CompressedImage(timestamp=stamp, frame_id="camera", data=_jpeg(record.frame), format="jpeg"), log_time=ns)
+        t1 = t + info.h
+        x1 = np.asarray(record.x_next, float)
+        self._ch_state.log({"k": int(record.k) + 1, "t": t1, **{n: float(v) for n, v in zip(info.state_names, x1)}}, log_time=self._ns(t1))
+        self._tf(t1, x1)
+        if gp is not None:
+            self._ch_gp.log({"after_step": int(record.k), **codec.gp_to_json(gp)}, log_time=self._ns(t1))
+        self._t_last = t1
+        self._maybe_flush()
+
+    def end(self, summary: dict) -> None:
+        """Write ``summary`` as the ``summary`` metadata record and finalise the file.
+
+        Idempotent: later calls do nothing.
+        """
+        if self._ended:
+            return
+        self._ended = True
+        try:
+            level = fm.LogLevel.Warning if summary.get("interrupted") else fm.LogLevel.Info
+            if self.info is not None:
+                self._log(self._t_last, level, f"run ended: {json.dumps(codec.jsonable(summary))}")
+            self._writer.write_metadata("summary", {str(k): json.dumps(codec.jsonable(v)) for k, v in summary.items()} or {"empty": "true"})
+        finally:
+            self._writer.close()
+
+
+def _jpeg(frame: np.ndarray, quality: int = 80) -> bytes:
+    from PIL import Image
+
+    arr = np.asarray(frame)
+    if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
+        raise ValueError(f"camera frame must be (H, W, 3) uint8, got shape {arr.shape} dtype {arr.dtype}")
+    buf = io.BytesIO()
+    Image.fromarray(arr).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()

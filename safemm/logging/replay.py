@@ -1,0 +1,220 @@
+"""Replay a recorded MCAP run into rerun (:func:`replay`).
+
+The MCAP written by :class:`~safemm.logging.McapLogger` carries the run's
+:class:`~safemm.records.RunInfo`, every :class:`~safemm.records.StepRecord` and
+:class:`~safemm.records.GPSnapshot` as JSON (:mod:`safemm.logging.codec`) and the camera
+frames as JPEG; the replay rebuilds them and logs them through
+:class:`~safemm.logging.RerunLogger`, so the result looks exactly like a live run.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import warnings
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+import rerun as rr
+from mcap.reader import NonSeekingReader
+
+from safemm.logging import codec
+from safemm.logging.blueprint import default_blueprint
+from safemm.logging.mcap_log import TOPICS
+from safemm.logging.rerun_log import RerunLogger
+from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
+
+__all__ = ["replay", "read_run", "RecordedRun"]
+
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecordedRun:
+    """What :func:`read_run` recovers from an MCAP file.
+
+    Attributes
+    ----------
+    info : RunInfo or None
+    gp0 : GPSnapshot or None
+        The GP logged by ``begin``.
+    steps : list of (StepRecord, GPSnapshot or None)
+        In step order, each with the GP after its update.
+    frames : dict of int to bytes
+        JPEG camera frames by step index.
+    metadata : dict of str to dict
+        Metadata records by name.
+    truncated : bool
+        Whether the file had no footer (writer killed) or ended mid-record.
+    """
+
+    def __init__(self) -> None:
+        self.info: RunInfo | None = None
+        self.gp0: GPSnapshot | None = None
+        self.steps: list[tuple[StepRecord, GPSnapshot | None]] = []
+        self.frames: dict[int, bytes] = {}
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.truncated = False
+
+
+def _protobuf_fields(buf: bytes) -> dict[int, bytes | int]:
+    """Top-level fields of a protobuf message (varint and length-delimited only)."""
+    out: dict[int, bytes | int] = {}
+    i, n = 0, len(buf)
+
+    def varint(j: int) -> tuple[int, int]:
+        shift = value = 0
+        while True:
+            b = buf[j]
+            value |= (b & 0x7F) << shift
+            j += 1
+            if not b & 0x80:
+                return value, j
+            shift += 7
+
+    while i < n:
+        key, i = varint(i)
+        field, wire = key >> 3, key & 7
+        if wire == 0:
+            out[field], i = varint(i)
+        elif wire == 2:
+            length, i = varint(i)
+            out[field] = bytes(buf[i : i + length])
+            i += length
+        elif wire == 1:
+            i += 8
+        elif wire == 5:
+            i += 4
+        else:
+            raise ValueError(f"unsupported protobuf wire type {wire} in field {field}")
+    return out
+
+
+def _open(source: str | Path | bytes | BinaryIO) -> bytes:
+    if isinstance(source, (str, Path)):
+        p = Path(source)
+        if not p.is_file():
+            raise FileNotFoundError(f"MCAP file not found: {p}")
+        return p.read_bytes()
+    if isinstance(source, (bytes, bytearray)):
+        return bytes(source)
+    if hasattr(source, "read"):
+        source.seek(0)
+        return source.read()
+    raise TypeError(f"source must be a path, bytes or a binary file, got {type(source).__name__}")
+
+
+def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
+    """Recover a run from an MCAP file, as far as it goes if the writer was killed.
+
+    Parameters
+    ----------
+    source : path, bytes or binary file
+
+    Raises
+    ------
+    ValueError
+        If the file holds no ``/run/info`` message (not a safemm run).
+    """
+    data = _open(source)
+    run = RecordedRun()
+    run.truncated = not data.endswith(_MAGIC)
+    try:
+        for md in NonSeekingReader(io.BytesIO(data)).iter_metadata():
+            run.metadata[md.name] = dict(md.metadata)
+    except Exception:  # noqa: BLE001 - a cut file ends with any kind of parse error
+        run.truncated = True
+    records: list[dict] = []
+    gps: dict[int, GPSnapshot] = {}
+    frames_by_time: dict[int, bytes] = {}
+    wanted = [TOPICS[k] for k in ("info", "record", "gp", "camera")]
+    try:
+        for _schema, channel, msg in NonSeekingReader(io.BytesIO(data)).iter_messages(topics=wanted, log_time_order=False):
+            if channel.topic == TOPICS["info"] and run.info is None:
+                run.info = codec.info_from_json(json.loads(msg.data))
+            elif channel.topic == TOPICS["record"]:
+                d = json.loads(msg.data)
+                d["_log_time"] = msg.log_time
+                records.append(d)
+            elif channel.topic == TOPICS["gp"]:
+                d = json.loads(msg.data)
+                gps[int(d.get("after_step", -1))] = codec.gp_from_json(d)
+            elif channel.topic == TOPICS["camera"]:
+                fields = _protobuf_fields(msg.data)
+                frames_by_time[msg.log_time] = fields.get(2, b"")
+    except Exception:  # noqa: BLE001 - a cut file ends with any kind of parse error
+        run.truncated = True
+    if run.info is None:
+        raise ValueError("no /run/info message in the MCAP: not a safemm run, or cut before its first step")
+    run.gp0 = gps.get(-1)
+    for d in sorted(records, key=lambda r: int(r["k"])):
+        rec = codec.record_from_json(d)
+        run.steps.append((rec, gps.get(rec.k)))
+        if d["_log_time"] in frames_by_time:
+            run.frames[rec.k] = frames_by_time[d["_log_time"]]
+    return run
+
+
+def _summary(run: RecordedRun) -> dict:
+    md = run.metadata.get("summary")
+    if md is not None:
+        out = {}
+        for k, v in md.items():
+            try:
+                out[k] = json.loads(v)
+            except json.JSONDecodeError:
+                out[k] = v
+        out["rebuilt"] = False
+    else:
+        recs = [r for r, _ in run.steps]
+        out = {
+            "steps": len(recs),
+            "interrupted": True,
+            "containment_rate": float(np.mean([r.contained for r in recs])) if recs else None,
+            "unsafe_hits": int(sum(r.unsafe_hit for r in recs)),
+            "modes": {m: sum(r.mode == m for r in recs) for m in MODES},
+            "rebuilt": True,
+        }
+    out["truncated"] = run.truncated
+    return out
+
+
+def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream) -> dict:
+    """Re-log a recorded MCAP run through :class:`RerunLogger` into ``recording``.
+
+    Sends :func:`default_blueprint` of the run, then the same entities as a live run.
+
+    Parameters
+    ----------
+    path : path, bytes or binary file
+        An MCAP written by :class:`~safemm.logging.McapLogger`, possibly without footer.
+    recording : rerun.RecordingStream
+        Destination (the caller sets its sink).
+
+    Returns
+    -------
+    dict
+        The run's summary: from the ``summary`` metadata, or rebuilt from the messages if
+        the writer never finished (``rebuilt: True``); ``truncated`` says whether the
+        file was cut. A cut file also raises a :class:`UserWarning`.
+    """
+    if not isinstance(recording, rr.RecordingStream):
+        raise TypeError(f"recording must be a rerun.RecordingStream, got {type(recording).__name__}")
+    run = read_run(path)
+    if run.truncated:
+        warnings.warn(
+            f"MCAP {path if isinstance(path, (str, Path)) else '<stream>'} is truncated (no footer: the writer was "
+            f"killed); replaying the {len(run.steps)} step(s) recovered",
+            UserWarning,
+            stacklevel=2,
+        )
+    recording.send_blueprint(default_blueprint(run.info))
+    logger = RerunLogger(recording)
+    summary = _summary(run)
+    logger.begin(run.info, run.gp0)
+    for rec, gp in run.steps:
+        logger.log_step(rec, gp)
+        if rec.k in run.frames:
+            logger.log_encoded_frame(rec.k, rec.t, run.frames[rec.k])
+    logger.end(summary)
+    return summary

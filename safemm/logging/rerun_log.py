@@ -1,0 +1,322 @@
+"""Log a closed-loop run to rerun (:class:`RerunLogger`).
+
+Library code never calls ``rr.init``: the caller owns the :class:`rerun.RecordingStream`
+(see :func:`safemm.logging.start_rerun` for the command-line helper).
+
+Entity tree (``<plane>`` is e.g. ``X_Y`` or ``psi_v``)::
+
+    scene/                   main plane (RunInfo.plane); planes/<plane>/ for the extra ones
+        safe, goal, unsafe   static boxes (unsafe only where its projection is bounded)
+        tube                 the plan's boxes at every sub-step end, coloured by mode
+        enclosures           certified enclosures of the sub-steps (lighter)
+        predicted            box predicted for the next state
+        path                 the plant's trajectory so far
+        state                the plant's current state
+    gp/<output>/...          1-D input: mean, band, bounds, truth, obs against the input
+    gp/mean|sd|truth/...     2-D input: images over the grid with the observations
+    series/state|input|telemetry/<name>   scalars
+    camera                   MuJoCo frames (JPEG)
+    log/events, log/mode     text logs
+
+2-D views in rerun are y-down; every 2-D position is logged with its *second coordinate
+negated* so that "up" is up in the viewer (image views keep pixel coordinates with the
+largest second input at the top).
+
+Time lines: ``step`` (the step index ``k``) and ``time`` (seconds). Step ``k``'s plan,
+boxes and telemetry are logged at ``step = k``; the GP after the step's update, which is
+the one the next plan uses, at ``step = k + 1``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun as rr
+
+from safemm.box import Box
+from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
+
+__all__ = ["RerunLogger", "MODE_COLORS", "plane_path", "plane_extent", "colormap"]
+
+MODE_COLORS = {"goal": (40, 170, 70), "explore": (50, 110, 230), "fallback": (245, 140, 20)}
+"""RGB of each mode (goal green, explore blue, fallback orange)."""
+
+SAFE_COLOR = (150, 150, 150)
+GOAL_BOX_COLOR = (0, 190, 150)
+UNSAFE_COLOR = (220, 40, 40)
+PATH_COLOR = (30, 30, 30)
+TRUTH_COLOR = (200, 30, 200)
+
+# A few samples of the viridis colour map, interpolated linearly.
+_VIRIDIS = np.array(
+    [[68, 1, 84], [71, 44, 122], [59, 81, 139], [44, 113, 142], [33, 144, 141],
+     [39, 173, 129], [92, 200, 99], [170, 220, 50], [253, 231, 37]], dtype=float
+)
+
+
+def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """Map ``values`` (any shape) to viridis RGB, shape ``values.shape + (3,)``, uint8."""
+    v = np.asarray(values, dtype=float)
+    lo = float(np.nanmin(v)) if lo is None else lo
+    hi = float(np.nanmax(v)) if hi is None else hi
+    s = np.clip((v - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(v)
+    pos = s * (len(_VIRIDIS) - 1)
+    i = np.minimum(pos.astype(int), len(_VIRIDIS) - 2)
+    frac = (pos - i)[..., None]
+    return ((1 - frac) * _VIRIDIS[i] + frac * _VIRIDIS[i + 1]).round().astype(np.uint8)
+
+
+def plane_path(info: RunInfo, plane: tuple[int, int]) -> str:
+    """Entity path of a state plane: ``scene`` for ``info.plane``, else ``planes/<a>_<b>``."""
+    if tuple(plane) == tuple(info.plane):
+        return "scene"
+    return f"planes/{info.state_names[plane[0]]}_{info.state_names[plane[1]]}"
+
+
+def plane_extent(info: RunInfo, plane: tuple[int, int]) -> Box:
+    """Finite drawing extent of a plane: hull of the safe and goal boxes (and the finite
+    parts of the unsafe boxes) on it, padded by 5 %; only used to clip infinite boxes."""
+    dims = list(plane)
+    lo, hi = [], []
+    for d in dims:
+        vals = [info.safe.lo[d], info.safe.hi[d], info.goal.lo[d], info.goal.hi[d], info.x0[d]]
+        vals += [b.lo[d] for b in info.unsafe] + [b.hi[d] for b in info.unsafe]
+        fin = [v for v in vals if np.isfinite(v)]
+        a, b = (min(fin), max(fin)) if fin else (-1.0, 1.0)
+        pad = 0.05 * (b - a) if b > a else 1.0
+        lo.append(a - pad)
+        hi.append(b + pad)
+    return Box(lo, hi)
+
+
+def _flip(p: np.ndarray) -> np.ndarray:
+    """Negate the second coordinate (rerun 2-D views are y-down)."""
+    q = np.array(p, dtype=float, copy=True)
+    q[..., 1] = -q[..., 1]
+    return q
+
+
+def _boxes(lo: np.ndarray, hi: np.ndarray, dims: list[int], extent: Box | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``mins, sizes`` of boxes ``[lo, hi]`` (shape ``(B, n)``) on ``dims``, y flipped."""
+    lo2 = np.atleast_2d(lo)[:, dims].astype(float)
+    hi2 = np.atleast_2d(hi)[:, dims].astype(float)
+    if extent is not None:
+        lo2 = np.clip(lo2, extent.lo, extent.hi)
+        hi2 = np.clip(hi2, extent.lo, extent.hi)
+    mins = np.stack([lo2[:, 0], -hi2[:, 1]], axis=1)
+    return mins, hi2 - lo2
+
+
+def _rgba(rgb: tuple[int, int, int], alpha: int) -> tuple[int, int, int, int]:
+    return (rgb[0], rgb[1], rgb[2], alpha)
+
+
+class RerunLogger:
+    """A :class:`~safemm.records.RunLogger` that writes to a rerun recording.
+
+    Parameters
+    ----------
+    recording : rerun.RecordingStream
+        Where to log; the caller sets its sinks (file, viewer) and calls ``rr.init``-like
+        setup. This class never does.
+    frames : bool
+        Log the camera frames of MuJoCo plants (JPEG, quality 80).
+    """
+
+    def __init__(self, recording: rr.RecordingStream, frames: bool = True) -> None:
+        if not isinstance(recording, rr.RecordingStream):
+            raise TypeError(f"recording must be a rerun.RecordingStream, got {type(recording).__name__}")
+        self.rec = recording
+        self.frames = bool(frames)
+        self.info: RunInfo | None = None
+        self._paths: dict[tuple[int, int], list[np.ndarray]] = {}
+        self._mode: str | None = None
+        self._ended = False
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _planes(self) -> list[tuple[int, int]]:
+        info = self.info
+        return [tuple(info.plane)] + [tuple(p) for p in info.extra_planes]
+
+    def _time(self, step: int, t: float) -> None:
+        self.rec.set_time("step", sequence=int(step))
+        self.rec.set_time("time", duration=float(t))
+
+    # -- RunLogger -------------------------------------------------------------------------
+    def begin(self, info: RunInfo, gp: GPSnapshot | None) -> None:
+        """Log the static scene, the series styles, the start state and the first GP."""
+        if not isinstance(info, RunInfo):
+            raise TypeError(f"info must be a RunInfo, got {type(info).__name__}")
+        self.info = info
+        rec = self.rec
+        for plane in self._planes():
+            dims, root, ext = list(plane), plane_path(info, plane), plane_extent(info, plane)
+            m, s = _boxes(info.safe.lo, info.safe.hi, dims, ext)
+            rec.log(f"{root}/safe", rr.Boxes2D(mins=m, sizes=s, colors=SAFE_COLOR, draw_order=1.0), static=True)
+            m, s = _boxes(info.goal.lo, info.goal.hi, dims, ext)
+            rec.log(f"{root}/goal", rr.Boxes2D(mins=m, sizes=s, colors=GOAL_BOX_COLOR, labels="goal", draw_order=2.0), static=True)
+            drawn = [b for b in info.unsafe if np.any(np.isfinite(b.lo[dims]) | np.isfinite(b.hi[dims]))]
+            if drawn:
+                m, s = _boxes(np.array([b.lo for b in drawn]), np.array([b.hi for b in drawn]), dims, ext)
+                rec.log(f"{root}/unsafe", rr.Boxes2D(mins=m, sizes=s, colors=UNSAFE_COLOR, radii=rr.Radius.ui_points(2.5), draw_order=3.0), static=True)
+            self._paths[plane] = [np.asarray(info.x0, float)[dims][None]]
+        for group, names, units in (("state", info.state_names, info.state_units), ("input", info.input_names, info.input_units)):
+            for name, unit in zip(names, units):
+                rec.log(f"series/{group}/{name}", rr.SeriesLines(names=f"{name} ({unit})"), static=True)
+        for name, label in (("mode", f"mode ({', '.join(f'{i}={m}' for i, m in enumerate(MODES))})"),
+                            ("solve_time_s", "planning time (s)"), ("step_time_s", "step time (s)"),
+                            ("contained", "next state in predicted box (0/1)"), ("gp_size", "GP observations"),
+                            ("cost", "cost")):
+            rec.log(f"series/telemetry/{name}", rr.SeriesLines(names=label), static=True)
+        rec.log("info", rr.TextDocument(_info_markdown(info), media_type=rr.MediaType.MARKDOWN), static=True)
+        self._time(0, 0.0)
+        for name, v in zip(info.state_names, np.asarray(info.x0, float)):
+            rec.log(f"series/state/{name}", rr.Scalars(float(v)))
+        for plane in self._planes():
+            p = _flip(np.asarray(info.x0, float)[list(plane)][None])
+            rec.log(f"{plane_path(info, plane)}/state", rr.Points2D(p, colors=PATH_COLOR, radii=rr.Radius.ui_points(6.0), draw_order=20.0))
+        rec.log("log/events", rr.TextLog(f"run {info.scenario} started ({info.system}, {info.plant} plant)", level=rr.TextLogLevel.INFO))
+        if gp is not None:
+            self._log_gp(gp)
+
+    def log_step(self, record: StepRecord, gp: GPSnapshot | None) -> None:
+        """Log step ``k``: plan boxes, path, series, events, frame; then the updated GP."""
+        if self.info is None:
+            raise RuntimeError("RerunLogger.log_step called before begin()")
+        if record.mode not in MODES:
+            raise ValueError(f"record.mode must be one of {MODES}, got {record.mode!r}")
+        info, rec = self.info, self.rec
+        self._time(record.k, record.t)
+        color = MODE_COLORS[record.mode]
+        for plane in self._planes():
+            dims, root = list(plane), plane_path(info, plane)
+            m, s = _boxes(record.tube_lo, record.tube_hi, dims)
+            rec.log(f"{root}/tube", rr.Boxes2D(mins=m, sizes=s, colors=_rgba(color, 255), radii=rr.Radius.ui_points(1.0), draw_order=12.0))
+            if record.enc_lo is not None and record.enc_hi is not None:
+                m, s = _boxes(record.enc_lo, record.enc_hi, dims)
+                rec.log(f"{root}/enclosures", rr.Boxes2D(mins=m, sizes=s, colors=_rgba(color, 70), radii=rr.Radius.ui_points(0.75), draw_order=11.0))
+            else:
+                rec.log(f"{root}/enclosures", rr.Clear(recursive=False))
+            m, s = _boxes(record.predicted_lo, record.predicted_hi, dims)
+            rec.log(f"{root}/predicted", rr.Boxes2D(mins=m, sizes=s, colors=(0, 0, 0), radii=rr.Radius.ui_points(2.0), labels="next", draw_order=13.0))
+            seg = np.asarray(record.plant_path, float)[:, dims]
+            self._paths[plane].append(seg)
+            rec.log(f"{root}/path", rr.LineStrips2D([_flip(np.vstack(self._paths[plane]))], colors=PATH_COLOR, radii=rr.Radius.ui_points(2.0), draw_order=15.0))
+            rec.log(f"{root}/state", rr.Points2D(_flip(np.asarray(record.x_next, float)[dims][None]), colors=_rgba(color, 255), radii=rr.Radius.ui_points(6.0), draw_order=20.0))
+        for name, v in zip(info.state_names, np.asarray(record.x, float)):
+            rec.log(f"series/state/{name}", rr.Scalars(float(v)))
+        for name, v in zip(info.input_names, np.asarray(record.u, float)):
+            rec.log(f"series/input/{name}", rr.Scalars(float(v)))
+        tele = {
+            "mode": float(MODES.index(record.mode)),
+            "solve_time_s": record.solve_time_s,
+            "step_time_s": record.step_time_s,
+            "contained": float(bool(record.contained)),
+            "gp_size": float(record.gp_size),
+            "cost": record.cost,
+        }
+        for name, v in tele.items():
+            if np.isfinite(v):
+                rec.log(f"series/telemetry/{name}", rr.Scalars(float(v)))
+        if record.mode != self._mode:
+            level = rr.TextLogLevel.WARN if record.mode == "fallback" else rr.TextLogLevel.INFO
+            rec.log("log/mode", rr.TextLog(f"k={record.k}: mode {self._mode} -> {record.mode}", level=level))
+            self._mode = record.mode
+        for ev in record.events:
+            rec.log("log/events", rr.TextLog(f"k={record.k}: {ev}", level=rr.TextLogLevel.INFO))
+        if not record.contained:
+            rec.log("log/events", rr.TextLog(f"k={record.k}: next state outside its predicted box", level=rr.TextLogLevel.WARN))
+        if record.unsafe_hit:
+            rec.log("log/events", rr.TextLog(f"k={record.k}: plant entered an unsafe box", level=rr.TextLogLevel.ERROR))
+        if self.frames and record.frame is not None:
+            rec.log("camera", rr.Image(np.asarray(record.frame, dtype=np.uint8)).compress(jpeg_quality=80))
+        self._time(record.k + 1, record.t + info.h)
+        for name, v in zip(info.state_names, np.asarray(record.x_next, float)):
+            rec.log(f"series/state/{name}", rr.Scalars(float(v)))
+        if gp is not None:
+            self._log_gp(gp)
+
+    def log_encoded_frame(self, k: int, t: float, data: bytes, media_type: str = "image/jpeg") -> None:
+        """Log an already-compressed camera frame at step ``k`` (used by the replay)."""
+        self._time(k, t)
+        self.rec.log("camera", rr.EncodedImage(contents=data, media_type=media_type))
+
+    def end(self, summary: dict) -> None:
+        """Log the summary as a text document and flush the recording; idempotent."""
+        if self._ended:
+            return
+        self._ended = True
+        lines = "\n".join(f"- **{k}**: {v}" for k, v in summary.items())
+        self.rec.log("summary", rr.TextDocument(f"# Run summary\n\n{lines}\n", media_type=rr.MediaType.MARKDOWN), static=True)
+        level = rr.TextLogLevel.WARN if summary.get("interrupted") else rr.TextLogLevel.INFO
+        self.rec.log("log/events", rr.TextLog(f"run ended: {summary}", level=level))
+        self.rec.flush()
+
+    # -- GP ------------------------------------------------------------------------------
+    def _log_gp(self, gp: GPSnapshot) -> None:
+        info, rec = self.info, self.rec
+        q = np.asarray(gp.grid).shape[1]
+        names = info.disturbance_names
+        if q == 1:
+            z = np.asarray(gp.grid, float)[:, 0]
+            order = np.argsort(z)
+            z = z[order]
+            for j, name in enumerate(names):
+                mu, sd = gp.mean[order, j], gp.sd[order, j]
+                up, lo = mu + gp.beta * sd, mu - gp.beta * sd
+                root = f"gp/{name}"
+                rec.log(f"{root}/mean", rr.LineStrips2D([_flip(np.stack([z, mu], 1))], colors=(30, 90, 200), radii=rr.Radius.ui_points(2.0), draw_order=5.0))
+                band = [_flip(np.stack([z, up], 1)), _flip(np.stack([z, lo], 1))]
+                rec.log(f"{root}/band", rr.LineStrips2D(band, colors=(120, 160, 230), radii=rr.Radius.ui_points(1.0), labels=[f"+{gp.beta:g} sd", f"-{gp.beta:g} sd"], draw_order=4.0))
+                if gp.truth is not None:
+                    rec.log(f"{root}/truth", rr.LineStrips2D([_flip(np.stack([z, gp.truth[order, j]], 1))], colors=TRUTH_COLOR, radii=rr.Radius.ui_points(1.5), draw_order=6.0))
+                if len(gp.z_obs):
+                    rec.log(f"{root}/obs", rr.Points2D(_flip(np.stack([gp.z_obs[:, 0], gp.w_obs[:, j]], 1)), colors=(0, 0, 0), radii=rr.Radius.ui_points(4.0), draw_order=8.0))
+                if gp.bound_boxes_lo is not None and len(gp.bound_boxes_lo):
+                    lo_b = np.stack([gp.bound_boxes_lo[:, 0], gp.bound_w_lo[:, j]], 1)
+                    hi_b = np.stack([gp.bound_boxes_hi[:, 0], gp.bound_w_hi[:, j]], 1)
+                    m, s = _boxes(lo_b, hi_b, [0, 1])
+                    rec.log(f"{root}/bounds", rr.Boxes2D(mins=m, sizes=s, colors=(245, 140, 20, 110), radii=rr.Radius.ui_points(0.75), draw_order=7.0))
+                else:
+                    rec.log(f"{root}/bounds", rr.Clear(recursive=False))
+        elif q == 2:
+            gx_n, gy_n = gp.grid_shape
+            grid = np.asarray(gp.grid, float).reshape(gx_n, gy_n, 2)
+            gx, gy = grid[:, 0, 0], grid[0, :, 1]
+            dx = (gx[-1] - gx[0]) / max(gx_n - 1, 1)
+            dy = (gy[-1] - gy[0]) / max(gy_n - 1, 1)
+
+            def to_pixel(zz: np.ndarray) -> np.ndarray:
+                # image column = first input, row 0 = largest second input
+                return np.stack([(zz[:, 0] - gx[0]) / dx + 0.5, (gy[-1] - zz[:, 1]) / dy + 0.5], 1)
+
+            fields = {"mean": gp.mean, "sd": gp.sd}
+            if gp.truth is not None:
+                fields["truth"] = gp.truth
+            vlo = float(min(np.min(gp.mean), np.min(gp.truth) if gp.truth is not None else np.inf))
+            vhi = float(max(np.max(gp.mean), np.max(gp.truth) if gp.truth is not None else -np.inf))
+            for key, vals in fields.items():
+                for j, name in enumerate(names):
+                    img = np.asarray(vals, float)[:, j].reshape(gx_n, gy_n).T[::-1]
+                    rng = (None, None) if key == "sd" else (vlo, vhi)
+                    root = f"gp/{key}" if len(names) == 1 else f"gp/{key}/{name}"
+                    rec.log(f"{root}/image", rr.Image(colormap(img, *rng)))
+                    if len(gp.z_obs):
+                        rec.log(f"{root}/obs", rr.Points2D(to_pixel(np.asarray(gp.z_obs, float)), colors=(255, 255, 255), radii=rr.Radius.ui_points(3.0), draw_order=10.0))
+                    lo_txt = np.min(vals[:, j]) if rng[0] is None else rng[0]
+                    hi_txt = np.max(vals[:, j]) if rng[1] is None else rng[1]
+                    rec.log(f"{root}/range", rr.TextDocument(f"{key} {name}: colour scale [{lo_txt:.3g}, {hi_txt:.3g}] over "
+                                                       f"{info.state_names[info.gp_inputs[0]]} in [{gx[0]:g}, {gx[-1]:g}], "
+                                                       f"{info.state_names[info.gp_inputs[1]]} in [{gy[0]:g}, {gy[-1]:g}]"))
+        else:
+            raise ValueError(f"GP snapshots with {q} inputs cannot be drawn (only 1 or 2)")
+
+
+def _info_markdown(info: RunInfo) -> str:
+    states = ", ".join(f"{n} ({u})" for n, u in zip(info.state_names, info.state_units))
+    inputs = ", ".join(f"{n} ({u})" for n, u in zip(info.input_names, info.input_units))
+    return (
+        f"# {info.scenario}\n\n- system: {info.system}, plant: {info.plant}\n- state: {states}\n- input: {inputs}\n"
+        f"- h = {info.h:g} s, horizon D = {info.horizon}, {info.substeps} sub-steps\n- beta = {info.beta:g}\n\n"
+        "2-D views: second coordinate drawn upwards (logged negated). Boxes: plan tube coloured by mode "
+        "(goal green, explore blue, fallback orange), certified enclosures lighter, predicted next box black.\n"
+    )
