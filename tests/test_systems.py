@@ -187,7 +187,9 @@ def test_decomposition_sign_conditions(system, lower):
     lo, hi, wlo, whi, u = _ordered(system, rng, 3000)
     args = (lo, u, wlo, hi, whi) if lower else (hi, u, whi, lo, wlo)
     n_checked = 0
-    for which, size, expected_sign in ((0, system.n, 1), (3, system.n, -1), (2, system.p, 1), (4, system.p, -1)):
+    # (argument, its size, expected sign): conditions 2, 3 and 4 of section IV-A
+    conditions = ((0, system.n, 1), (3, system.n, -1), (2, system.p, 1), (4, system.p, -1))
+    for which, size, expected_sign in conditions:
         for j in range(size):
             for sign in (1.0, -1.0):
                 q = expected_sign * _slopes(system, args, which, j, sign, lower)
@@ -331,9 +333,7 @@ def test_f_and_d_broadcast(system):
 # ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    "system, n, m, p", [(CAR, 4, 2, 1), (QUAD, 6, 2, 2)], ids=IDS
-)
+@pytest.mark.parametrize("system, n, m, p", [(CAR, 4, 2, 1), (QUAD, 6, 2, 2)], ids=IDS)
 def test_dimensions_names_and_units(system, n, m, p):
     assert isinstance(system, System)
     assert (system.n, system.m, system.p) == (n, m, p)
