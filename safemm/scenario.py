@@ -502,7 +502,8 @@ def _system_params(system: str, params: dict) -> dict:
     out = {}
     for key, value in params.items():
         if key not in known:
-            raise ScenarioError(_unknown_key_message(f"system_params.{key}", key, known, system))
+            where = f"system_params (fields of {_PARAMS[system].__name__})"
+            raise ScenarioError(_unknown_key_message(f"system_params.{key}", key, known, where))
         out[key] = _finite(value, f"system_params.{key}")
     return out
 
@@ -576,25 +577,32 @@ def validate(s: Scenario) -> None:
         )
 
     # U inside the system's own input box
-    own = system.input_box
+    lo, hi = s.input_box.lo.tolist(), s.input_box.hi.tolist()
+    own_lo, own_hi = system.input_box.lo.tolist(), system.input_box.hi.tolist()
     out = [
-        f"{system.input_names[i]}: [{s.input_box.lo[i]!r}, {s.input_box.hi[i]!r}] "
-        f"not in [{own.lo[i]!r}, {own.hi[i]!r}]"
+        f"{system.input_names[i]}: [{lo[i]!r}, {hi[i]!r}] not in [{own_lo[i]!r}, {own_hi[i]!r}]"
         for i in range(m)
-        if s.input_box.lo[i] < own.lo[i] or s.input_box.hi[i] > own.hi[i]
+        if lo[i] < own_lo[i] or hi[i] > own_hi[i]
     ]
     if out:
+        tip = ""
+        if all(
+            max(own_lo[i] - lo[i], hi[i] - own_hi[i]) <= 1e-4 * abs(own_hi[i] - own_lo[i])
+            for i in range(m)
+        ):
+            tip = "; write exact angles as strings such as 'pi/3'"
         raise ScenarioError(
             f"input_box leaves the system's input box (set by system_params "
-            f"{s.system_params!r}) in {'; '.join(out)}"
+            f"{s.system_params!r}) in {'; '.join(out)}{tip}"
         )
 
     # start state
     x0 = np.array(s.x0)
+    safe_lo, safe_hi = s.safe.lo.tolist(), s.safe.hi.tolist()
     out = [
-        f"x0{_name(names, i)} = {x0[i]!r} not in [{s.safe.lo[i]!r}, {s.safe.hi[i]!r}]"
+        f"x0{_name(names, i)} = {s.x0[i]!r} not in [{safe_lo[i]!r}, {safe_hi[i]!r}]"
         for i in range(n)
-        if not s.safe.lo[i] <= x0[i] <= s.safe.hi[i]
+        if not safe_lo[i] <= s.x0[i] <= safe_hi[i]
     ]
     if out:
         raise ScenarioError(f"x0 lies outside the safe box: {'; '.join(out)}")
