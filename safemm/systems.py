@@ -166,6 +166,10 @@ class KinematicBicycle(_Dims):
         p = self.params
         return Box([-p.a_max, -p.delta_max], [p.a_max, p.delta_max])
 
+    def kernel(self) -> tuple[int, np.ndarray]:
+        """Code and parameters of the compiled twin in :mod:`safemm._kernels`."""
+        return 0, np.array([self.params.l_f, self.params.l_r])
+
     def slip(self, delta):
         """Slip angle ``beta(delta)`` of eq. (14) (rad)."""
         p = self.params
@@ -268,6 +272,10 @@ class PlanarQuadrotor(_Dims):
         """``U = [(-u1_max, -u2_max), (u1_max, u2_max)]``."""
         p = self.params
         return Box([-p.u1_max, -p.u2_max], [p.u1_max, p.u2_max])
+
+    def kernel(self) -> tuple[int, np.ndarray]:
+        """Code and parameters of the compiled twin in :mod:`safemm._kernels`."""
+        return 1, np.array([self.params.a_g])
 
     def f(self, x, u, w):
         """Vector field of eq. (23); shapes ``(..., 6)``, ``(..., 2)``, ``(..., 2)``."""

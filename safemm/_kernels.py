@@ -1,0 +1,279 @@
+"""Compiled (numba) twin of the certified rollout for the built-in systems.
+
+The numpy implementation in :mod:`safemm.reach` is the specification; this module
+re-states the same arithmetic per candidate sequence in compiled loops, because the
+planner evaluates thousands of sequences per control step and numpy's per-call overhead
+dominates at that size (measured in ``benchmarks/bench_reach.py``). The tests check that
+both give the same boxes.
+
+Systems are identified by a small integer code and a parameter vector:
+
+- ``CAR`` (eq. (16)): ``prm = (l_f, l_r)``
+- ``QUAD`` (eq. (24)): ``prm = (a_g,)``
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+CAR = 0
+QUAD = 1
+
+_TWO_PI = 2.0 * math.pi
+_HALF_PI = 0.5 * math.pi
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _has(lo, hi, phase):
+    k = math.ceil((lo - phase) / _TWO_PI)
+    return phase + _TWO_PI * k <= hi
+
+
+@njit(cache=True, error_model="numpy")
+def _d_sin(a, ah):
+    lo = min(a, ah)
+    hi = max(a, ah)
+    if a <= ah:
+        if _has(lo, hi, -_HALF_PI):
+            return -1.0
+        return min(math.sin(lo), math.sin(hi))
+    if _has(lo, hi, _HALF_PI):
+        return 1.0
+    return max(math.sin(lo), math.sin(hi))
+
+
+@njit(cache=True, error_model="numpy")
+def _d_cos(a, ah):
+    lo = min(a, ah)
+    hi = max(a, ah)
+    if a <= ah:
+        if _has(lo, hi, math.pi):
+            return -1.0
+        return min(math.cos(lo), math.cos(hi))
+    if _has(lo, hi, 0.0):
+        return 1.0
+    return max(math.cos(lo), math.cos(hi))
+
+
+@njit(cache=True, error_model="numpy")
+def _d_mul(b1, b2, c1, c2):
+    p1 = b1 * b2
+    p2 = c1 * b2
+    p3 = b1 * c2
+    p4 = c1 * c2
+    if b1 <= c1 and b2 <= c2:
+        return min(min(p1, p2), min(p3, p4))
+    return max(max(p1, p2), max(p3, p4))
+
+
+@njit(cache=True, error_model="numpy")
+def _d(code, prm, x, u, w, xh, wh, out):
+    if code == CAR:
+        l_f, l_r = prm[0], prm[1]
+        beta = math.atan(l_r / (l_f + l_r) * math.tan(u[1]))
+        psi = x[2] + beta
+        psih = xh[2] + beta
+        v, vh = x[3], xh[3]
+        out[0] = _d_mul(v, _d_cos(psi, psih), vh, _d_cos(psih, psi))
+        out[1] = _d_mul(v, _d_sin(psi, psih), vh, _d_sin(psih, psi))
+        c = math.sin(beta) / l_r
+        out[2] = c * v if c >= 0.0 else c * vh
+        out[3] = _d_mul(1.0 - wh[0], u[0], 1.0 - w[0], u[0])
+    else:
+        a_g = prm[0]
+        th, thh = x[4], xh[4]
+        out[0] = x[1]
+        out[1] = -_d_mul(u[0], _d_sin(thh, th), u[0], _d_sin(th, thh)) + w[0]
+        out[2] = x[3]
+        out[3] = _d_mul(u[0], _d_cos(th, thh), u[0], _d_cos(thh, th)) - a_g + w[1]
+        out[4] = x[5]
+        out[5] = u[1]
+
+
+@njit(cache=True, error_model="numpy")
+def _bound2(origin, top, cell, cells, tmin, tmax, flo, fhi, zlo, zhi, wlo, whi, a, b, kk):
+    """Cell-table query of :class:`safemm.tables.TabulatedBound` (2-D layout; a 1-D table
+    is passed with a dummy second axis of one cell)."""
+    p = flo.shape[0]
+    for i in range(2):
+        if not (zlo[i] >= origin[i] and zhi[i] <= top[i]):
+            for k in range(p):
+                wlo[k] = flo[k]
+                whi[k] = fhi[k]
+            return
+    for i in range(2):
+        x0 = int(math.floor((zlo[i] - origin[i]) / cell[i] - 1e-9))
+        x1 = int(math.floor((zhi[i] - origin[i]) / cell[i] + 1e-9))
+        x0 = min(max(x0, 0), cells[i] - 1)
+        x1 = min(max(x1, 0), cells[i] - 1)
+        if x1 < x0:
+            x1 = x0
+        k = 0
+        while (2 << k) <= x1 - x0 + 1:
+            k += 1
+        a[i] = x0
+        b[i] = x1 - (1 << k) + 1
+        kk[i] = k
+    kx, ky = kk[0], kk[1]
+    for k in range(p):
+        wlo[k] = min(
+            min(tmin[kx, ky, a[0], a[1], k], tmin[kx, ky, b[0], a[1], k]),
+            min(tmin[kx, ky, a[0], b[1], k], tmin[kx, ky, b[0], b[1], k]),
+        )
+        whi[k] = max(
+            max(tmax[kx, ky, a[0], a[1], k], tmax[kx, ky, b[0], a[1], k]),
+            max(tmax[kx, ky, a[0], b[1], k], tmax[kx, ky, b[0], b[1], k]),
+        )
+
+
+@njit(cache=True, error_model="numpy")
+def _emb(code, prm, gpi, tab1, tab2, lo, hi, u, res, slo, shi, zlo, zhi, wlo, whi, ib):
+    origin, top, cell, cells, flo, fhi = tab1
+    tmin1, tmax1 = tab2
+    zlo[1] = 0.0
+    zhi[1] = 0.0
+    for i in range(gpi.shape[0]):
+        zlo[i] = lo[gpi[i]]
+        zhi[i] = hi[gpi[i]]
+    _bound2(origin, top, cell, cells, tmin1, tmax1, flo, fhi, zlo, zhi, wlo, whi,
+            ib[0], ib[1], ib[2])
+    _d(code, prm, lo, u, wlo, hi, whi, slo)  # eq. (10), lower corner
+    _d(code, prm, hi, u, whi, lo, wlo, shi)  # eq. (10), upper corner
+    for i in range(lo.shape[0]):
+        slo[i] -= res[i]
+        shi[i] += res[i]
+
+
+@njit(cache=True, error_model="numpy")
+def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
+         out_lo, out_hi, enc_lo, enc_hi, cert):
+    """Certified rollout of sequence ``s`` (the frozen-slope step of safemm.reach)."""
+    D = U.shape[1]
+    n = x0lo.shape[0]
+    p = tab1[4].shape[0]
+    slo = np.empty(n)
+    shi = np.empty(n)
+    elo = np.empty(n)
+    ehi = np.empty(n)
+    clo = np.empty(n)
+    chi = np.empty(n)
+    zlo = np.empty(2)
+    zhi = np.empty(2)
+    wlo = np.empty(p)
+    whi = np.empty(p)
+    ib = np.empty((3, 2), np.int64)
+    for i in range(n):
+        out_lo[s, 0, i] = x0lo[i]
+        out_hi[s, 0, i] = x0hi[i]
+    cert[s] = True
+    for j in range(D * S):
+        u = U[s, j // S]
+        lo0 = out_lo[s, j]
+        hi0 = out_hi[s, j]
+        if j == 0:
+            # slopes at the start box seed the first guess; later sub-steps reuse the
+            # slopes verified on the previous enclosure
+            _emb(code, prm, gpi, tab1, tab2, lo0, hi0, u, res, slo, shi, zlo, zhi, wlo, whi, ib)
+        for i in range(n):
+            a = lo0[i] + tau * min(slo[i], 0.0)
+            b = hi0[i] + tau * max(shi[i], 0.0)
+            pad = 0.1 * (b - a) + 1e-9 * (1.0 + abs(a) + abs(b))
+            elo[i] = a - pad
+            ehi[i] = b + pad
+        ok = False
+        for _ in range(max_iter):
+            _emb(code, prm, gpi, tab1, tab2, elo, ehi, u, res, slo, shi, zlo, zhi, wlo, whi, ib)
+            ok = True
+            for i in range(n):
+                clo[i] = lo0[i] + tau * min(slo[i], 0.0)
+                chi[i] = hi0[i] + tau * max(shi[i], 0.0)
+                if clo[i] < elo[i] or chi[i] > ehi[i]:
+                    ok = False
+            if ok:
+                break
+            for i in range(n):
+                nlo = min(elo[i], clo[i])
+                nhi = max(ehi[i], chi[i])
+                pad = 0.2 * (nhi - nlo) + 1e-9 * (1.0 + abs(nlo) + abs(nhi))
+                if clo[i] < elo[i]:
+                    elo[i] = nlo - pad
+                if chi[i] > ehi[i]:
+                    ehi[i] = nhi + pad
+        if not ok:
+            cert[s] = False
+            for jj in range(j, D * S):
+                for i in range(n):
+                    out_lo[s, jj + 1, i] = -np.inf
+                    out_hi[s, jj + 1, i] = np.inf
+                    enc_lo[s, jj, i] = -np.inf
+                    enc_hi[s, jj, i] = np.inf
+            return
+        for i in range(n):
+            out_lo[s, j + 1, i] = lo0[i] + tau * slo[i]
+            out_hi[s, j + 1, i] = hi0[i] + tau * shi[i]
+            enc_lo[s, j, i] = clo[i]
+            enc_hi[s, j, i] = chi[i]
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def _rollout(code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
+             out_lo, out_hi, enc_lo, enc_hi, cert):
+    for s in prange(U.shape[0]):
+        _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
+             out_lo, out_hi, enc_lo, enc_hi, cert)
+
+
+def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max_iter):
+    """Run the compiled certified rollout; returns ``lo, hi, enc_lo, enc_hi, certified``."""
+    N, D, _ = U.shape
+    n = x0lo.shape[0]
+    K = D * substeps
+    out_lo = np.empty((N, K + 1, n))
+    out_hi = np.empty((N, K + 1, n))
+    enc_lo = np.empty((N, K, n))
+    enc_hi = np.empty((N, K, n))
+    cert = np.empty(N, dtype=np.bool_)
+    if table.q == 1:
+        # dummy second axis: one cell over [0, 0] that the query always hits
+        tab1 = (
+            np.array([table.origin[0], 0.0]),
+            np.array([table.top[0], 0.0]),
+            np.array([table.cell[0], 1.0]),
+            np.array([table.cells[0], 1], dtype=np.int64),
+            table.fallback_lo,
+            table.fallback_hi,
+        )
+        tab2 = (table.tmin[:, None, :, None, :], table.tmax[:, None, :, None, :])
+    else:
+        tab1 = (
+            table.origin,
+            table.top,
+            table.cell,
+            table.cells.astype(np.int64),
+            table.fallback_lo,
+            table.fallback_hi,
+        )
+        tab2 = (table.tmin, table.tmax)
+    _rollout(
+        code,
+        np.asarray(prm, dtype=np.float64),
+        np.asarray(gp_inputs, dtype=np.int64),
+        tab1,
+        tab2,
+        x0lo,
+        x0hi,
+        np.ascontiguousarray(U, dtype=np.float64),
+        int(substeps),
+        float(tau),
+        residual,
+        int(max_iter),
+        out_lo,
+        out_hi,
+        enc_lo,
+        enc_hi,
+        cert,
+    )
+    return out_lo, out_hi, enc_lo, enc_hi, cert

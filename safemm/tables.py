@@ -1,0 +1,154 @@
+"""Cell tables of a disturbance bound: O(1) box queries for the compiled rollout.
+
+:class:`TabulatedBound` takes any sound :class:`~safemm.reach.DisturbanceBound` (the GP's
+certified box bound), evaluates it once on every cell of a uniform grid over a domain of
+the GP inputs, and stores range-minimum / range-maximum sparse tables of those cell
+bounds. A box query returns the minimum (maximum) of the cell bounds over the cells that
+cover the box. It is sound whenever the cell bounds are: every point of the box lies in
+one of those cells, and each cell's bound holds over the whole cell. Boxes that are not
+inside the domain get the underlying bound's global value (its bound over ``[-inf, inf]``).
+
+The tables are rebuilt after every GP update (one vectorised call over all cells).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from safemm.box import Box
+
+__all__ = ["TabulatedBound"]
+
+
+def _sparse_1d(v: np.ndarray, op) -> np.ndarray:
+    """Sparse table over axis 0 of ``v`` (G, ...): level k holds op over 2^k cells."""
+    g = v.shape[0]
+    levels = max(1, int(np.floor(np.log2(g))) + 1)
+    out = np.empty((levels,) + v.shape)
+    out[0] = v
+    for k in range(1, levels):
+        s = 1 << (k - 1)
+        out[k] = out[k - 1]
+        out[k, : g - s] = op(out[k - 1, : g - s], out[k - 1, s:])
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class TabulatedBound:
+    """Range tables of a disturbance bound over a uniform cell grid (1-D or 2-D inputs).
+
+    Build with :meth:`from_bound`. Satisfies the ``DisturbanceBound`` protocol.
+    """
+
+    origin: np.ndarray
+    """Lower corner of the domain, shape ``(q,)``."""
+    top: np.ndarray
+    """Upper corner of the domain, shape ``(q,)``."""
+    cell: np.ndarray
+    """Cell size per axis, shape ``(q,)``."""
+    cells: np.ndarray
+    """Number of cells per axis (int), shape ``(q,)``."""
+    tmin: np.ndarray
+    """Sparse min table: 1-D ``(L, G, p)``; 2-D ``(Lx, Ly, Gx, Gy, p)``."""
+    tmax: np.ndarray
+    """Sparse max table, same shape."""
+    fallback_lo: np.ndarray
+    """Global lower bound used outside the domain, shape ``(p,)``."""
+    fallback_hi: np.ndarray
+    """Global upper bound, shape ``(p,)``."""
+
+    @classmethod
+    def from_bound(cls, bound, domain: Box, cells) -> "TabulatedBound":
+        """Tabulate ``bound.box_bounds`` on ``cells`` cells per axis over ``domain``."""
+        q = domain.dim
+        if q not in (1, 2):
+            raise ValueError(f"tables support 1-D or 2-D inputs, got a {q}-D domain")
+        if not np.all(np.isfinite(domain.stacked())) or np.any(domain.width <= 0):
+            raise ValueError(f"the tabulated domain must be bounded with positive width: {domain}")
+        cells = np.broadcast_to(np.asarray(cells, dtype=int), (q,)).copy()
+        if np.any(cells < 1):
+            raise ValueError(f"cells must be positive, got {cells.tolist()}")
+        cell = domain.width / cells
+        axes = [domain.lo[i] + cell[i] * np.arange(cells[i] + 1) for i in range(q)]
+        if q == 1:
+            lo = axes[0][:-1, None]
+            hi = axes[0][1:, None]
+        else:
+            gx, gy = np.meshgrid(axes[0], axes[1], indexing="ij")
+            lo = np.stack([gx[:-1, :-1], gy[:-1, :-1]], axis=-1)
+            hi = np.stack([gx[1:, 1:], gy[1:, 1:]], axis=-1)
+        wlo, whi = bound.box_bounds(lo, hi)
+        glo, ghi = bound.box_bounds(np.full(q, -np.inf), np.full(q, np.inf))
+        wlo, whi = np.asarray(wlo, float), np.asarray(whi, float)
+        if q == 1:
+            tmin = _sparse_1d(wlo, np.minimum)
+            tmax = _sparse_1d(whi, np.maximum)
+        else:
+            tx_min = _sparse_1d(wlo, np.minimum)  # over x: (Lx, Gx, Gy, p)
+            tx_max = _sparse_1d(whi, np.maximum)
+            # then over y: (Ly, Gy, Lx, Gx, p) -> (Lx, Ly, Gx, Gy, p)
+            order = (2, 0, 3, 1, 4)
+            tmin = _sparse_1d(np.moveaxis(tx_min, 2, 0), np.minimum).transpose(order)
+            tmax = _sparse_1d(np.moveaxis(tx_max, 2, 0), np.maximum).transpose(order)
+        return cls(
+            domain.lo.copy(),
+            domain.hi.copy(),
+            cell,
+            cells,
+            np.ascontiguousarray(tmin),
+            np.ascontiguousarray(tmax),
+            np.asarray(glo, float).reshape(-1),
+            np.asarray(ghi, float).reshape(-1),
+        )
+
+    @property
+    def q(self) -> int:
+        """Input dimension."""
+        return int(self.origin.shape[0])
+
+    def _index(self, lo, hi):
+        # Cell indices covering [lo, hi]; the 1e-9 cell nudges make rounding conservative.
+        f_lo = (lo - self.origin) / self.cell - 1e-9
+        f_hi = (hi - self.origin) / self.cell + 1e-9
+        inside = np.all((lo >= self.origin) & (hi <= self.top), axis=-1)
+        i0 = np.clip(np.floor(np.nan_to_num(f_lo)), 0, self.cells - 1).astype(int)
+        i1 = np.clip(np.floor(np.nan_to_num(f_hi)), 0, self.cells - 1).astype(int)
+        i1 = np.maximum(i0, i1)
+        k = np.floor(np.log2(i1 - i0 + 1)).astype(int)
+        return i0, i1, k, inside
+
+    def box_bounds(self, lo, hi):
+        """Bounds over boxes ``[lo, hi]`` of shape ``(..., q)`` -> ``(..., p)`` each."""
+        lo = np.asarray(lo, float)
+        hi = np.asarray(hi, float)
+        if lo.shape != hi.shape or lo.shape[-1] != self.q:
+            raise ValueError(f"boxes must have shape (..., {self.q}), got {lo.shape} and {hi.shape}")
+        bad = np.isnan(lo) | np.isnan(hi) | (lo > hi)
+        if bad.any():
+            i = tuple(np.argwhere(bad)[0])
+            raise ValueError(f"invalid box at {i}: lo={lo[i]!r}, hi={hi[i]!r}")
+        i0, i1, k, inside = self._index(lo, hi)
+        if self.q == 1:
+            a, b, kk = i0[..., 0], i1[..., 0], k[..., 0]
+            j = b - (1 << kk) + 1
+            wlo = np.minimum(self.tmin[kk, a], self.tmin[kk, j])
+            whi = np.maximum(self.tmax[kk, a], self.tmax[kk, j])
+        else:
+            ax, ay = i0[..., 0], i0[..., 1]
+            kx, ky = k[..., 0], k[..., 1]
+            bx = i1[..., 0] - (1 << kx) + 1
+            by = i1[..., 1] - (1 << ky) + 1
+            t, s = self.tmin, self.tmax
+            wlo = np.minimum(
+                np.minimum(t[kx, ky, ax, ay], t[kx, ky, bx, ay]),
+                np.minimum(t[kx, ky, ax, by], t[kx, ky, bx, by]),
+            )
+            whi = np.maximum(
+                np.maximum(s[kx, ky, ax, ay], s[kx, ky, bx, ay]),
+                np.maximum(s[kx, ky, ax, by], s[kx, ky, bx, by]),
+            )
+        wlo = np.where(inside[..., None], wlo, self.fallback_lo)
+        whi = np.where(inside[..., None], whi, self.fallback_hi)
+        return wlo, whi
