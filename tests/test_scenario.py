@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import json
 import math
 import tomllib
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import safemm.scenario as scenario_module
 from safemm.box import Box
 from safemm.scenario import (
     CostConfig,
@@ -489,3 +492,56 @@ def test_goal_coverage_matches_brute_force():
         covered_seen += brute
         uncovered_seen += not brute
     assert covered_seen > 20 and uncovered_seen > 20
+
+
+# ---------------------------------------------------------------------------------------
+# Documentation: docs/scenario_schema.md and the field docstrings
+# ---------------------------------------------------------------------------------------
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "scenario_schema.md"
+
+
+def test_schema_doc_example_loads(tmp_path):
+    text = DOCS.read_text()
+    example = text.split("```toml\n", 1)[1].split("```", 1)[0]
+    s = _load(tmp_path, example)
+    assert (s.name, s.truth, s.truth_seed, s.gp.beta) == ("my_quad", "random_wind", 3, 5.2)
+    assert s.initial_observations == ((-2.0,), (-1.0,), (0.0,))
+    assert s.input_box == s.system_obj().input_box and s.planner.candidates == 256
+
+
+def test_schema_doc_lists_every_key():
+    text = DOCS.read_text()
+    classes = (Scenario, GPConfig, CostConfig, PlannerConfig)
+    keys = {f.name for cls in classes for f in dataclasses.fields(cls)}
+    keys -= {"gp", "cost", "planner", "unsafe"}  # documented as tables
+    keys |= {"dims", "lo", "hi"}
+    missing = sorted(k for k in keys if f"| `{k}` |" not in text)
+    assert not missing, f"docs/scenario_schema.md does not document {missing}"
+    for table in ("`[gp]`", "`[cost]`", "`[planner]`", "`[[unsafe]]`"):
+        assert f"| {table} |" in text
+
+
+def test_every_field_has_a_docstring():
+    tree = ast.parse(Path(scenario_module.__file__).read_text())
+    wanted = {"Scenario", "GPConfig", "CostConfig", "PlannerConfig"}
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef) and node.name in wanted:
+            wanted.discard(node.name)
+            body = node.body
+            for i, stmt in enumerate(body):
+                if isinstance(stmt, ast.AnnAssign):
+                    nxt = body[i + 1] if i + 1 < len(body) else None
+                    documented = (
+                        isinstance(nxt, ast.Expr)
+                        and isinstance(nxt.value, ast.Constant)
+                        and isinstance(nxt.value.value, str)
+                        and nxt.value.value.strip()
+                    )
+                    assert documented, f"{node.name}.{stmt.target.id} has no docstring"
+    assert not wanted
+
+
+def test_cells_integer_applies_to_every_axis(tmp_path):
+    s = _load(tmp_path, _edit("car_paper", ("[gp]   ", "[gp]\ncells = 150\n#")))
+    assert s.gp.cells == (150, 150)
