@@ -254,6 +254,75 @@ def main(argv: list[str] | None = None) -> int:
     return 130 if interrupted else 0
 
 
+# -- helpers shared by the logging tests --------------------------------------------------
+
+RERUN = str(Path(sys.executable).with_name("rerun"))
+"""The ``rerun`` command-line tool of this environment."""
+
+
+def rrd_verify(path: str | Path) -> tuple[int, str]:
+    """``rerun rrd verify PATH``: return code and combined output."""
+    import subprocess
+
+    out = subprocess.run([RERUN, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    return out.returncode, out.stdout + out.stderr
+
+
+def rrd_entities(path: str | Path) -> dict[str, dict]:
+    """Entities of the recording (not the blueprint) in an ``.rrd`` from ``rerun rrd print``.
+
+    Returns ``{entity: {"rows": total rows, "columns": set of "Archetype:component"}}``.
+    """
+    import re
+    import subprocess
+
+    out = subprocess.run([RERUN, "rrd", "print", str(path)], capture_output=True, text=True, timeout=120)
+    if out.returncode != 0:
+        raise RuntimeError(f"rerun rrd print failed: {out.stderr[-2000:]}")
+    pat = re.compile(r"^Chunk\(\S+\) with (\d+) rows \([^)]*\) - (/\S*) - data columns: \[(.*)\]$")
+    ents: dict[str, dict] = {}
+    for line in out.stdout.splitlines():
+        m = pat.match(line.strip())
+        if not m:
+            continue
+        rows, ent, cols = int(m.group(1)), m.group(2), set(m.group(3).split())
+        if ent.startswith(("/view/", "/container/", "/viewport", "/time_panel", "/blueprint_panel", "/selection_panel", "/top_panel")):
+            continue
+        e = ents.setdefault(ent.lstrip("/"), {"rows": 0, "columns": set()})
+        e["rows"] += rows
+        e["columns"] |= cols
+    return ents
+
+
+def record_fake(system: str, steps: int, rrd: Path | None, mcap, frames: bool = False, mjcf_path: str | None = None,
+                interrupted: bool = False, **kw) -> tuple[RunInfo, GPSnapshot, list[tuple[StepRecord, GPSnapshot]], dict]:
+    """Log a fake run to ``rrd`` (rerun file, if given) and ``mcap`` (path or file, if given).
+
+    Returns ``(info, gp0, [(record, gp), ...], summary)``.
+    """
+    import rerun as rr
+
+    from safemm.logging import McapLogger, MultiLogger, RerunLogger, default_blueprint
+
+    info, gp0, it = fake_run(system, steps, frames=frames, mjcf_path=mjcf_path, **kw)
+    loggers = []
+    if rrd is not None:
+        rec = rr.RecordingStream(f"test-{system}")
+        rec.save(str(rrd), default_blueprint=default_blueprint(info))
+        loggers.append(RerunLogger(rec))
+    if mcap is not None:
+        loggers.append(McapLogger(mcap))
+    logger = MultiLogger(loggers)
+    pairs = []
+    logger.begin(info, gp0)
+    for rec_, gp in it:
+        logger.log_step(rec_, gp)
+        pairs.append((rec_, gp))
+    summary = summary_of([r for r, _ in pairs], interrupted)
+    logger.end(summary)
+    return info, gp0, pairs, summary
+
+
 if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     sys.exit(main())

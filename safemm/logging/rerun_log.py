@@ -120,13 +120,18 @@ class RerunLogger:
         setup. This class never does.
     frames : bool
         Log the camera frames of MuJoCo plants (JPEG, quality 80).
+    disconnect_on_end : bool
+        :meth:`end` disconnects the recording's sinks, which finalises an ``.rrd`` file
+        (footer written) even if the process is about to be interrupted again; pass
+        ``False`` to keep a served viewer alive after the run.
     """
 
-    def __init__(self, recording: rr.RecordingStream, frames: bool = True) -> None:
+    def __init__(self, recording: rr.RecordingStream, frames: bool = True, disconnect_on_end: bool = True) -> None:
         if not isinstance(recording, rr.RecordingStream):
             raise TypeError(f"recording must be a rerun.RecordingStream, got {type(recording).__name__}")
         self.rec = recording
         self.frames = bool(frames)
+        self.disconnect_on_end = bool(disconnect_on_end)
         self.info: RunInfo | None = None
         self._paths: dict[tuple[int, int], list[np.ndarray]] = {}
         self._mode: str | None = None
@@ -241,7 +246,8 @@ class RerunLogger:
         self.rec.log("camera", rr.EncodedImage(contents=data, media_type=media_type))
 
     def end(self, summary: dict) -> None:
-        """Log the summary as a text document and flush the recording; idempotent."""
+        """Log the summary as a text document, flush and (by default) disconnect the
+        recording; idempotent."""
         if self._ended:
             return
         self._ended = True
@@ -250,6 +256,8 @@ class RerunLogger:
         level = rr.TextLogLevel.WARN if summary.get("interrupted") else rr.TextLogLevel.INFO
         self.rec.log("log/events", rr.TextLog(f"run ended: {summary}", level=level))
         self.rec.flush()
+        if self.disconnect_on_end:
+            self.rec.disconnect()
 
     # -- GP ------------------------------------------------------------------------------
     def _log_gp(self, gp: GPSnapshot) -> None:
