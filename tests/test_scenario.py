@@ -545,3 +545,10 @@ def test_every_field_has_a_docstring():
 def test_cells_integer_applies_to_every_axis(tmp_path):
     s = _load(tmp_path, _edit("car_paper", ("[gp]   ", "[gp]\ncells = 150\n#")))
     assert s.gp.cells == (150, 150)
+
+
+def test_unsafe_box_without_dims_is_full_dimensional(tmp_path):
+    extra = '\n[[unsafe]]\nlo = [3.0, -1.0, 12.0, -1.0, "-pi", -1.0]\nhi = [4.0, 1.0, 13.0, 1.0, "pi", 1.0]\n'
+    s = _load(tmp_path, _edit("quad_paper", (None, extra)))
+    assert s.unsafe[-1] == Box([3, -1, 12, -1, -PI, -1], [4, 1, 13, 1, PI, 1])
+    assert scenario_to_dict(s)["unsafe"][-1]["dims"] == [0, 1, 2, 3, 4, 5]
