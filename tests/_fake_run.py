@@ -323,6 +323,36 @@ def record_fake(system: str, steps: int, rrd: Path | None, mcap, frames: bool = 
     return info, gp0, pairs, summary
 
 
+def same(a, b) -> bool:
+    """Equal arrays (same shape, NaN equal to NaN), or both ``None``."""
+    if a is None or b is None:
+        return a is None and b is None
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
+
+
+def assert_record_equal(r, s) -> None:
+    """Every field of two StepRecords equal, except the frame."""
+    for name in r.__dataclass_fields__:
+        if name == "frame":
+            continue
+        va, vb = getattr(r, name), getattr(s, name)
+        if isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
+            assert same(va, vb), name
+        else:
+            assert va == vb, name
+
+
+def assert_gp_equal(g, h) -> None:
+    """Every field of two GPSnapshots equal."""
+    for name in g.__dataclass_fields__:
+        va, vb = getattr(g, name), getattr(h, name)
+        if isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
+            assert same(va, vb), name
+        else:
+            assert va == vb, name
+
+
 if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     sys.exit(main())

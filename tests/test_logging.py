@@ -34,7 +34,15 @@ from safemm.logging.rerun_log import _boxes, colormap
 from safemm.box import Box
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _fake_run import fake_run, record_fake, rrd_entities, rrd_verify  # noqa: E402
+from _fake_run import (  # noqa: E402
+    assert_gp_equal,
+    assert_record_equal,
+    fake_run,
+    record_fake,
+    rrd_entities,
+    rrd_verify,
+    same,
+)
 
 SYSTEMS = ("car", "quadrotor")
 FAKE_RUN = Path(__file__).resolve().parent / "_fake_run.py"
@@ -45,33 +53,6 @@ def _strict_rerun():
     rr.set_strict_mode(True)
     yield
     rr.set_strict_mode(False)
-
-
-def _same(a, b) -> bool:
-    if a is None or b is None:
-        return a is None and b is None
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    return a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
-
-
-def _assert_record_equal(r, s) -> None:
-    for name in r.__dataclass_fields__:
-        if name == "frame":
-            continue
-        va, vb = getattr(r, name), getattr(s, name)
-        if isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
-            assert _same(va, vb), name
-        else:
-            assert va == vb, name
-
-
-def _assert_gp_equal(g, h) -> None:
-    for name in g.__dataclass_fields__:
-        va, vb = getattr(g, name), getattr(h, name)
-        if isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
-            assert _same(va, vb), name
-        else:
-            assert va == vb, name
 
 
 def _mjcf(tmp_path: Path) -> Path:
@@ -92,17 +73,17 @@ def test_codec_round_trip_is_exact_through_json_text(system):
     assert info2.safe == info.safe and info2.goal == info.goal and info2.unsafe == info.unsafe
     assert any(np.isinf(b.lo).any() for b in info2.unsafe)  # free components survive
     assert info2.state_names == info.state_names and info2.plane == info.plane
-    assert info2.extra_planes == info.extra_planes and _same(info2.x0, info.x0)
-    _assert_gp_equal(codec.gp_from_json(json.loads(json.dumps(codec.gp_to_json(gp0), allow_nan=False))), gp0)
+    assert info2.extra_planes == info.extra_planes and same(info2.x0, info.x0)
+    assert_gp_equal(codec.gp_from_json(json.loads(json.dumps(codec.gp_to_json(gp0), allow_nan=False))), gp0)
     for rec, gp in it:
         text = json.dumps(codec.record_to_json(rec), allow_nan=False)
-        _assert_record_equal(codec.record_from_json(json.loads(text)), rec)
-        _assert_gp_equal(codec.gp_from_json(json.loads(json.dumps(codec.gp_to_json(gp), allow_nan=False))), gp)
+        assert_record_equal(codec.record_from_json(json.loads(text)), rec)
+        assert_gp_equal(codec.gp_from_json(json.loads(json.dumps(codec.gp_to_json(gp), allow_nan=False))), gp)
 
 
 def test_codec_nonfinite_and_errors():
     a = np.array([[1.5, np.inf], [-np.inf, np.nan]])
-    assert _same(codec.decode_array(json.loads(json.dumps(codec.encode_array(a), allow_nan=False))), a)
+    assert same(codec.decode_array(json.loads(json.dumps(codec.encode_array(a), allow_nan=False))), a)
     with pytest.raises(ValueError, match="expected 1"):
         codec.decode_array([[1.0]], ndim=1)
     with pytest.raises(ValueError, match="'infinity'"):
@@ -247,9 +228,9 @@ def test_mcap_round_trip_from_bytesio(system, tmp_path):
             states.append(d)
     assert len(got_recs) == steps
     for (r, g), r2 in zip(pairs, sorted(got_recs, key=lambda r: r.k)):
-        _assert_record_equal(r2, r)
-        _assert_gp_equal(got_gps[r.k], g)
-    _assert_gp_equal(got_gps[-1], gp0)
+        assert_record_equal(r2, r)
+        assert_gp_equal(got_gps[r.k], g)
+    assert_gp_equal(got_gps[-1], gp0)
     last = max(states, key=lambda d: d["k"])
     assert last["k"] == steps and np.allclose([last[n] for n in info.state_names], pairs[-1][0].x_next)
     meta = {m.name: m.metadata for m in reader.iter_metadata()}
