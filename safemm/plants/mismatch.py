@@ -1,0 +1,148 @@
+"""Measure how far the MuJoCo car departs from the kinematic bicycle (eqs. (13)-(15)).
+
+Command::
+
+    python -m safemm.plants.mismatch --manoeuvres 40 --seed 0
+
+Each manoeuvre starts the car at a random state (speed within +-5 m/s) and applies four
+random controls from the input box (2 s), with the acceleration chosen so the bicycle's
+speed stays within +-5 m/s. For every 0.5 s step the bicycle ODE (the same ground truth,
+:meth:`CarPlant.truth`) is restarted from the car's state at the step start and the
+per-state deviation, the maximum over the step's physics-step grid, is recorded. The
+report groups the worst deviation by the largest speed during the step and gives the
+error of three candidate observations of ``g`` against the truth at the step end.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+import numpy as np
+
+from safemm.plants.car import CarPlant
+from safemm.plants.ode import OdePlant
+
+__all__ = ["StepDeviation", "random_manoeuvre", "step_deviations", "main"]
+
+SPEED_CLASSES = (1.0, 2.0, 3.0, 5.0)
+"""Upper edges of the speed classes of the report (m/s)."""
+
+JUMP_CLASSES = (0.1, 0.3, 0.6, 1.2, 2.1)
+"""Upper edges of the steering-jump classes of the report (rad)."""
+
+
+@dataclass(frozen=True)
+class StepDeviation:
+    """One control step of the car against the bicycle restarted at the step start."""
+
+    dev: np.ndarray
+    """Worst ``|car - bicycle|`` over the step per state ``(X, Y, psi, v)``, shape (4,)."""
+    speed: float
+    """Largest ``|v|`` of the car during the step (m/s)."""
+    u: np.ndarray
+    """The step's control ``(a, delta)``, shape (2,)."""
+    delta_jump: float
+    """``|delta - delta_previous|`` at the step start (rad)."""
+    obs_err: dict
+    """Error of candidate observations of ``g`` against the truth at the step end:
+    ``"last_step"`` (1 physics step), ``"window"`` (the plant's window), ``"whole_step"``
+    (average over the step); NaN when the plant gave no observation (``|a|`` too small,
+    a tyre sliding or the speed not tracked)."""
+
+
+def random_manoeuvre(rng: np.random.Generator, plant: CarPlant, steps: int = 4):
+    """A random start state and ``steps`` controls spanning the input box with the
+    bicycle's dry-road speed kept within +-5 m/s."""
+    box = plant.system.input_box
+    x0 = np.array(
+        [rng.uniform(-2.0, 5.0), rng.uniform(-3.0, 3.0), rng.uniform(-np.pi, np.pi),
+         rng.uniform(-5.0, 5.0)]
+    )
+    v, us = x0[3], []
+    for _ in range(steps):
+        lo = max(box.lo[0], (-5.0 - v) / plant.h)
+        hi = min(box.hi[0], (5.0 - v) / plant.h)
+        a = rng.choice([lo, hi, rng.uniform(lo, hi)])
+        delta = rng.choice([box.lo[1], box.hi[1], rng.uniform(box.lo[1], box.hi[1])])
+        us.append(np.array([a, delta]))
+        v += a * plant.h
+    return x0, us
+
+
+def step_deviations(plant: CarPlant, x0, controls) -> list[StepDeviation]:
+    """Run ``controls`` on ``plant`` from ``x0`` and compare each step to the bicycle."""
+    bicycle = OdePlant(plant.system, plant.truth, plant.h, path_points=plant.substeps + 1)
+    plant.reset(x0)
+    out, previous = [], 0.0
+    for u in controls:
+        u = np.asarray(u, float)
+        res = plant.step(u)
+        bicycle.reset(res.path[0])
+        ref = bicycle.step(u)
+        dev = np.abs(res.path - ref.path).max(axis=0)
+        a, x = u[0], res.x
+        errs = {}
+        g_true = float(plant.truth(x[:2])[0])
+        dt = plant.dt
+        for name, k in (("last_step", 1), ("window", plant.obs_steps), ("whole_step", plant.substeps)):
+            if res.w_obs is None:
+                errs[name] = np.nan
+            else:
+                vdot = (res.path[-1, 3] - res.path[-1 - k, 3]) / (k * dt)
+                errs[name] = 1.0 - vdot / a - g_true
+        out.append(
+            StepDeviation(dev, float(np.abs(res.path[:, 3]).max()), u, abs(u[1] - previous), errs)
+        )
+        previous = u[1]
+    return out
+
+
+def summarise(records: list[StepDeviation]) -> str:
+    """Text table of the worst per-state deviation by speed class and observation errors."""
+    lines = [
+        "worst per-step deviation |car - bicycle| (max over the 0.5 s step), by the largest",
+        "speed in the step and the steering jump |delta - delta_prev| at its start",
+        f"{'speed <=':>9} {'|jump| <=':>9} {'steps':>6} {'X (m)':>9} {'Y (m)':>9} "
+        f"{'psi (rad)':>10} {'v (m/s)':>9}",
+    ]
+    for hi in SPEED_CLASSES:
+        for jump in JUMP_CLASSES:
+            sel = [r.dev for r in records if r.speed <= hi and r.delta_jump <= jump]
+            if sel:
+                w = np.max(sel, axis=0)
+                lines.append(
+                    f"{hi:>9.1f} {jump:>9.2f} {len(sel):>6d} {w[0]:>9.4f} {w[1]:>9.4f} "
+                    f"{w[2]:>10.4f} {w[3]:>9.4f}"
+                )
+    n_obs = sum(np.isfinite(r.obs_err["window"]) for r in records)
+    lines.append(f"observations kept: {n_obs} of {len(records)} steps")
+    lines.append("observation error g_obs - g_truth(step end): name, median |err|, 95 %, max")
+    for name in ("last_step", "window", "whole_step"):
+        e = np.abs([r.obs_err[name] for r in records])
+        e = e[np.isfinite(e)]
+        if e.size == 0:
+            continue
+        lines.append(f"  {name:<11} {np.median(e):.4f} {np.quantile(e, 0.95):.4f} {e.max():.4f}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command line; prints the report."""
+    parser = argparse.ArgumentParser(description="MuJoCo car vs kinematic bicycle mismatch")
+    parser.add_argument("--manoeuvres", type=int, default=40)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    plant = CarPlant()
+    records = []
+    for _ in range(args.manoeuvres):
+        x0, us = random_manoeuvre(rng, plant)
+        records += step_deviations(plant, x0, us)
+    print(summarise(records))
+    print(f"MuJoCo warnings: {plant.warnings}")
+    plant.close()
+
+
+if __name__ == "__main__":
+    main()
