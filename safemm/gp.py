@@ -53,7 +53,7 @@ __all__ = ["GPLearner", "kernel_metric", "BOUND_MODES"]
 BOUND_MODES = ("certified", "reference")
 """Accepted values of ``GPLearner.mode`` and of ``box_bounds(..., mode=...)``."""
 
-_DEFAULT_CELLS = {1: 2000, 2: 120}
+_DEFAULT_CELLS = {1: 4000, 2: 120}
 """Grid cells per axis of the certified envelope when ``cells=None``, by input dimension
 (chosen by measurement: see ``benchmarks/bench_gp_bounds.py``)."""
 
@@ -170,7 +170,7 @@ class GPLearner:
         dimension ``q``. Inputs outside are fine; boxes reaching outside get the global
         fallback bound.
     cells : int, sequence of int (length q) or None
-        Grid cells per axis of the certified envelope; ``None`` picks 2000 in 1-D and 120
+        Grid cells per axis of the certified envelope; ``None`` picks 4000 in 1-D and 120
         per axis in 2-D (chosen by measurement).
     mode : {"certified", "reference"}
         Default mode of :meth:`box_bounds`.
@@ -680,11 +680,12 @@ class GPLearner:
 
     def _certified(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Table look-ups minus/plus the margin (steps 5 and 6); ``(B, q)`` -> ``(B, p)``."""
+        outside = (lo < self._dlo) | (hi > self._dhi)
         t_lo = (lo - self._dlo) * self._inv_h
         t_hi = (hi - self._dlo) * self._inv_h
-        outside = (t_lo < 0.0) | (t_hi > self._cells)
-        np.clip(t_lo, 0.0, self._cells, out=t_lo)
-        np.clip(t_hi, 0.0, self._cells, out=t_hi)
+        for t in (t_lo, t_hi):  # the in-domain part (np.clip is slower)
+            np.maximum(t, 0.0, out=t)
+            np.minimum(t, self._cells, out=t)
         j0 = np.floor(t_lo).astype(np.intp)
         j1 = np.ceil(t_hi).astype(np.intp)
         k = self._lg[j1 - j0]
@@ -693,8 +694,9 @@ class GPLearner:
             base = k[:, 0] * self._lev_stride[0]
             f0 = base + j0[:, 0]
             f1 = base + j1[:, 0]
-            wl = np.minimum(self._tmin[f0], self._tmin[f1])
-            wh = np.maximum(self._tmax[f0], self._tmax[f1])
+            # np.take is several times faster than fancy indexing of rows
+            wl = np.minimum(np.take(self._tmin, f0, axis=0), np.take(self._tmin, f1, axis=0))
+            wh = np.maximum(np.take(self._tmax, f0, axis=0), np.take(self._tmax, f1, axis=0))
         else:
             base = k @ self._lev_stride
             starts = (j0 * self._pos_stride, j1 * self._pos_stride)
@@ -704,11 +706,11 @@ class GPLearner:
                 for a, c in enumerate(choice):
                     f += starts[c][:, a]
                 if wl is None:
-                    wl = self._tmin[f]
-                    wh = self._tmax[f]
+                    wl = np.take(self._tmin, f, axis=0)
+                    wh = np.take(self._tmax, f, axis=0)
                 else:
-                    np.minimum(wl, self._tmin[f], out=wl)
-                    np.maximum(wh, self._tmax[f], out=wh)
+                    np.minimum(wl, np.take(self._tmin, f, axis=0), out=wl)
+                    np.maximum(wh, np.take(self._tmax, f, axis=0), out=wh)
         wl -= self.margin_
         wh += self.margin_
         out_any = outside.any(axis=1)
