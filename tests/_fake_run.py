@@ -154,7 +154,6 @@ def fake_run(
     def gen() -> Iterator[tuple[StepRecord, GPSnapshot]]:
         x = info.x0.astype(float).copy()
         z_obs = z0.copy()
-        mode_prev = None
         dt = info.h / sub
         for k in range(steps):
             mode = "explore" if k < 3 else ("fallback" if k % 5 == 4 else "goal")
@@ -190,7 +189,7 @@ def fake_run(
                 wh = truth(bhi) + 0.05
                 gp = GPSnapshot(**{**gp.__dict__, "bound_boxes_lo": blo, "bound_boxes_hi": bhi,
                                    "bound_w_lo": np.minimum(wl, wh), "bound_w_hi": np.maximum(wl, wh)})
-            events = (f"mode {mode_prev} -> {mode}",) if mode != mode_prev else ()
+            events = ("goal and explore problems not certified: fallback plan",) if mode == "fallback" else ()
             rec = StepRecord(
                 k=k, t=k * info.h, x=x.copy(), u=u, mode=mode, plan_inputs=np.array(us),
                 tube_lo=tube_lo, tube_hi=tube_hi, enc_lo=enc_lo, enc_hi=enc_hi,
@@ -202,7 +201,6 @@ def fake_run(
                 feasible=mode != "fallback", observation_z=z_new, observation_w=truth(z_new[None])[0],
                 events=events, frame=_frame(k) if frames else None,
             )
-            mode_prev = mode
             x = x_next
             yield rec, gp
 
@@ -233,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     info, gp0, steps = fake_run(args.system, args.steps, frames=args.frames)
     loggers = []
     if not args.no_rrd:
-        loggers.append(RerunLogger(start_rerun(args, f"safemm-{info.scenario}", default_blueprint(info))))
+        loggers.append(RerunLogger(start_rerun(args, f"safemm-{info.scenario}", default_blueprint(info, gp0))))
     if not args.no_mcap:
         loggers.append(McapLogger(args.mcap or default_mcap_path(info.scenario)))
     logger = MultiLogger(loggers)
@@ -308,7 +306,7 @@ def record_fake(system: str, steps: int, rrd: Path | None, mcap, frames: bool = 
     loggers = []
     if rrd is not None:
         rec = rr.RecordingStream(f"test-{system}")
-        rec.save(str(rrd), default_blueprint=default_blueprint(info))
+        rec.save(str(rrd), default_blueprint=default_blueprint(info, gp0))
         loggers.append(RerunLogger(rec))
     if mcap is not None:
         loggers.append(McapLogger(mcap))

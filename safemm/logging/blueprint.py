@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import numpy as np
 import rerun.blueprint as rrb
 
 from safemm.logging.rerun_log import plane_extent, plane_path
-from safemm.records import RunInfo
+from safemm.records import GPSnapshot, RunInfo
 
 __all__ = ["default_blueprint"]
 
@@ -24,7 +25,24 @@ def _plane_view(info: RunInfo, plane: tuple[int, int]) -> rrb.Spatial2DView:
     )
 
 
-def default_blueprint(info: RunInfo) -> rrb.Blueprint:
+def _gp_bounds(gp: GPSnapshot, j: int) -> rrb.VisualBounds2D:
+    """Bounds of the 1-D GP plot of output ``j``: the grid by the band, truth and data."""
+    z = np.asarray(gp.grid, float)[:, 0]
+    vals = [gp.mean[:, j] + gp.beta * gp.sd[:, j], gp.mean[:, j] - gp.beta * gp.sd[:, j]]
+    if gp.truth is not None:
+        vals.append(gp.truth[:, j])
+    if len(gp.w_obs):
+        vals.append(gp.w_obs[:, j])
+    v = np.concatenate(vals)
+    v = v[np.isfinite(v)]
+    lo, hi = (float(v.min()), float(v.max())) if v.size else (-1.0, 1.0)
+    pad_v = 0.1 * (hi - lo) if hi > lo else 1.0
+    pad_z = 0.03 * (z.max() - z.min()) if z.max() > z.min() else 1.0
+    # the second coordinate is logged negated (rerun 2-D views are y-down)
+    return rrb.VisualBounds2D(x_range=[z.min() - pad_z, z.max() + pad_z], y_range=[-(hi + pad_v), -(lo - pad_v)])
+
+
+def default_blueprint(info: RunInfo, gp: GPSnapshot | None = None) -> rrb.Blueprint:
     """Viewer layout for ``info``'s run.
 
     Left: the scene plane (large) with tabs for the extra planes, the info text and the
@@ -35,6 +53,9 @@ def default_blueprint(info: RunInfo) -> rrb.Blueprint:
     Parameters
     ----------
     info : RunInfo
+    gp : GPSnapshot, optional
+        The first GP snapshot; for a 1-D input it sets the GP plots' bounds (grid range by
+        the band's range), which otherwise fit the data.
     """
     if not isinstance(info, RunInfo):
         raise TypeError(f"info must be a RunInfo, got {type(info).__name__}")
@@ -44,17 +65,21 @@ def default_blueprint(info: RunInfo) -> rrb.Blueprint:
     if len(info.gp_inputs) == 1:
         gp_views = [
             rrb.Spatial2DView(origin=f"gp/{name}", name=f"{name} over {zname}: mean, ±beta sd, bounds, truth, obs",
-                              background=(255, 255, 255))
-            for name in info.disturbance_names
+                              background=(255, 255, 255), visual_bounds=None if gp is None else _gp_bounds(gp, j))
+            for j, name in enumerate(info.disturbance_names)
         ]
     else:
-        keys = ("mean", "sd", "truth")
-        if len(info.disturbance_names) == 1:
-            roots = [(f"gp/{k}", f"GP {k} of {info.disturbance_names[0]} over ({zname})") for k in keys]
-        else:
-            roots = [(f"gp/{k}/{n}", f"GP {k} of {n} over ({zname})") for k in keys for n in info.disturbance_names]
-        gp_views = [rrb.Spatial2DView(origin=r, name=label) for r, label in roots]
-    gp = rrb.Vertical(*gp_views, name="GP") if len(info.gp_inputs) == 1 else rrb.Horizontal(*gp_views, name="GP")
+        def image(key: str, name: str, label: str) -> rrb.Spatial2DView:
+            root = f"gp/{key}" if len(info.disturbance_names) == 1 else f"gp/{key}/{name}"
+            return rrb.Spatial2DView(origin=root, name=f"GP {label} of {name} over ({zname})")
+
+        # mean beside a tab of sd and truth: two readable images in the column
+        gp_views = [
+            rrb.Tabs(*[image("mean", n, "mean") for n in info.disturbance_names]) if len(info.disturbance_names) > 1
+            else image("mean", info.disturbance_names[0], "mean"),
+            rrb.Tabs(*[image(k, n, label) for k, label in (("sd", "sd"), ("truth", "truth")) for n in info.disturbance_names]),
+        ]
+    gp_view = rrb.Horizontal(*gp_views, name="GP")
     series = rrb.Tabs(
         rrb.TimeSeriesView(origin="series/state", name="state"),
         rrb.TimeSeriesView(origin="series/input", name="input"),
@@ -67,7 +92,7 @@ def default_blueprint(info: RunInfo) -> rrb.Blueprint:
         rrb.TextDocumentView(origin="summary", name="summary"),
     )
     left = rrb.Vertical(scene, bottom_left, row_shares=[3, 1])
-    right_parts = [gp, series]
+    right_parts = [gp_view, series]
     shares = [1, 1]
     if info.plant == "mujoco":
         right_parts.append(rrb.Spatial2DView(origin="camera", name="camera"))

@@ -182,7 +182,7 @@ def _summary(run: RecordedRun) -> dict:
 def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream) -> dict:
     """Re-log a recorded MCAP run through :class:`RerunLogger` into ``recording``.
 
-    Sends :func:`default_blueprint` of the run, then the same entities as a live run.
+    Sends :func:`default_blueprint` of the run (with its first GP snapshot), then the same entities as a live run.
 
     Parameters
     ----------
@@ -208,7 +208,7 @@ def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream) -
             UserWarning,
             stacklevel=2,
         )
-    recording.send_blueprint(default_blueprint(run.info))
+    recording.send_blueprint(default_blueprint(run.info, run.gp0))
     logger = RerunLogger(recording)
     summary = _summary(run)
     logger.begin(run.info, run.gp0)

@@ -202,7 +202,7 @@ class RerunLogger:
             else:
                 rec.log(f"{root}/enclosures", rr.Clear(recursive=False))
             m, s = _boxes(record.predicted_lo, record.predicted_hi, dims)
-            rec.log(f"{root}/predicted", rr.Boxes2D(mins=m, sizes=s, colors=(0, 0, 0), radii=rr.Radius.ui_points(2.0), labels="next", draw_order=13.0))
+            rec.log(f"{root}/predicted", rr.Boxes2D(mins=m, sizes=s, colors=(0, 0, 0), radii=rr.Radius.ui_points(2.0), draw_order=13.0))
             seg = np.asarray(record.plant_path, float)[:, dims]
             self._paths[plane].append(seg)
             rec.log(f"{root}/path", rr.LineStrips2D([_flip(np.vstack(self._paths[plane]))], colors=PATH_COLOR, radii=rr.Radius.ui_points(2.0), draw_order=15.0))
@@ -274,7 +274,7 @@ class RerunLogger:
                 root = f"gp/{name}"
                 rec.log(f"{root}/mean", rr.LineStrips2D([_flip(np.stack([z, mu], 1))], colors=(30, 90, 200), radii=rr.Radius.ui_points(2.0), draw_order=5.0))
                 band = [_flip(np.stack([z, up], 1)), _flip(np.stack([z, lo], 1))]
-                rec.log(f"{root}/band", rr.LineStrips2D(band, colors=(120, 160, 230), radii=rr.Radius.ui_points(1.0), labels=[f"+{gp.beta:g} sd", f"-{gp.beta:g} sd"], draw_order=4.0))
+                rec.log(f"{root}/band", rr.LineStrips2D(band, colors=(120, 160, 230), radii=rr.Radius.ui_points(1.0), draw_order=4.0))
                 if gp.truth is not None:
                     rec.log(f"{root}/truth", rr.LineStrips2D([_flip(np.stack([z, gp.truth[order, j]], 1))], colors=TRUTH_COLOR, radii=rr.Radius.ui_points(1.5), draw_order=6.0))
                 if len(gp.z_obs):
