@@ -37,12 +37,11 @@ from __future__ import annotations
 
 import itertools
 import numbers
-import warnings
 from typing import Any
 
 import numpy as np
 from scipy.linalg import LinAlgError, solve_triangular
-from sklearn.exceptions import ConvergenceWarning, NotFittedError
+from sklearn.exceptions import NotFittedError
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 
@@ -454,9 +453,7 @@ class GPLearner:
                 kernel=kernel, alpha=self._sn**2, optimizer=None, normalize_y=False
             )
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", ConvergenceWarning)
-                gpr.fit(Z, W)
+            gpr.fit(Z, W)
         except (LinAlgError, np.linalg.LinAlgError) as exc:
             raise ValueError(
                 f"the kernel matrix of {Z.shape[0]} observations is not positive definite "
