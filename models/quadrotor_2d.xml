@@ -24,12 +24,12 @@
       <joint name="z" type="slide" axis="0 0 1"/>
       <joint name="theta" type="hinge" axis="1 0 0"/>
       <site name="thrust" pos="0 0 0" size="0.02"/>
-      <geom name="frame" class="visual" type="box" size="0.05 0.3 0.03" rgba="0.2 0.2 0.25 1"/>
-      <geom name="rotor_left" class="visual" type="cylinder" pos="0 -0.3 0.05" size="0.12 0.01"
+      <geom name="frame" class="visual" type="box" size="0.08 0.45 0.05" rgba="0.2 0.2 0.25 1"/>
+      <geom name="rotor_left" class="visual" type="cylinder" pos="0 -0.45 0.08" size="0.18 0.015"
         rgba="0.8 0.2 0.2 0.8"/>
-      <geom name="rotor_right" class="visual" type="cylinder" pos="0 0.3 0.05" size="0.12 0.01"
+      <geom name="rotor_right" class="visual" type="cylinder" pos="0 0.45 0.08" size="0.18 0.015"
         rgba="0.2 0.2 0.8 0.8"/>
-      <camera name="track" mode="trackcom" pos="12 0 1" xyaxes="0 1 0 0 0 1" fovy="60"/>
+      <camera name="track" mode="trackcom" pos="8 0 0.5" xyaxes="0 1 0 0 0 1" fovy="60"/>
     </body>
   </worldbody>
 

@@ -34,7 +34,7 @@
     <geom name="pillar_right" class="marker" pos="0 5.5 4.5" size="0.5 0.5 5.5" rgba="0.7 0.2 0.2 0.9"/>
     <geom name="pillar_middle" class="marker" pos="0 0 5.5" size="0.5 1 1.5" rgba="0.7 0.2 0.2 0.9"/>
     <!-- safe box y in [-5, 5], z in [-2, 0]; goal z in [9, 11] (y in [-5, 5]) -->
-    <geom name="safe_box" class="marker" pos="0.6 0 -1" size="0.01 5 1" rgba="0.2 0.8 0.2 0.3"/>
-    <geom name="goal_box" class="marker" pos="0.6 0 10" size="0.01 5 1" rgba="0.9 0.8 0.1 0.3"/>
+    <geom name="safe_box" class="marker" pos="-0.6 0 -1" size="0.01 5 1" rgba="0.2 0.8 0.2 0.3"/>
+    <geom name="goal_box" class="marker" pos="-0.6 0 10" size="0.01 5 1" rgba="0.9 0.8 0.1 0.3"/>
   </worldbody>
 </mujoco>

@@ -6,11 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-mujoco = pytest.importorskip("mujoco")
-
-from safemm.plants import CarPlant, QuadrotorPlant, models_dir, reference_ice  # noqa: E402
-from safemm.plants.icy_road import RoadLayout, icy_road_xml  # noqa: E402
-from safemm.plants.mjcommon import load_model, warning_count  # noqa: E402
+from safemm.plants import CarPlant, QuadrotorPlant, models_dir, reference_ice
+from safemm.plants.icy_road import RoadLayout, icy_road_xml
+from safemm.plants.mjcommon import load_model, mujoco, warning_count
 
 SCENES = ["scene_wind.xml", "scene_icy_road.xml", "quadrotor_2d.xml"]
 

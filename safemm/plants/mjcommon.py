@@ -5,18 +5,19 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
+# offscreen rendering: the GL backend is chosen when mujoco is first imported
+os.environ.setdefault("MUJOCO_GL", "egl")
 
-from safemm.plants.paths import model_path
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from safemm.plants.paths import model_path  # noqa: E402
 
 __all__ = ["load_model", "joint_address", "body_id", "warning_count", "FrameRenderer"]
 
 
 def _mujoco():
-    """Import mujoco (rendering needs ``MUJOCO_GL`` set before the first import)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import mujoco
-
+    """The mujoco module, imported after ``MUJOCO_GL`` is set."""
     return mujoco
 
 
