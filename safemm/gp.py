@@ -199,6 +199,9 @@ class GPLearner:
         Global bound ``(|mu|_H + beta) sqrt(sigma_f)`` on ``|h-|`` and ``|h+|``.
     grid_shape_ : tuple of int
         Nodes per axis of the envelope grid (``cells + 1``).
+    covering_radius_ : float
+        ``rho``: length-scale-normalised distance within which every point of the domain
+        has a grid node (half the cell diagonal, slightly inflated for rounding).
     gpr_ : GaussianProcessRegressor
         The fitted scikit-learn model behind :meth:`predict`.
 
@@ -641,7 +644,10 @@ class GPLearner:
         mode : {"certified", "reference"}, optional
             Defaults to the learner's ``mode``. ``"certified"`` guarantees
             ``w_lo <= min_box (mu - beta sd)`` and ``w_hi >= max_box (mu + beta sd)``;
-            ``"reference"`` samples ``reference_points`` per axis (not sound).
+            ``"reference"`` samples ``reference_points`` per axis (not sound). Both are
+            relative to the band, not to the true ``g`` (see the module docstring). Boxes
+            reaching outside the domain (or with infinite corners) get the global fallback
+            ``-+ fallback_``.
 
         Returns
         -------
