@@ -84,6 +84,13 @@ def test_codec_round_trip_is_exact_through_json_text(system):
 def test_codec_nonfinite_and_errors():
     a = np.array([[1.5, np.inf], [-np.inf, np.nan]])
     assert same(codec.decode_array(json.loads(json.dumps(codec.encode_array(a), allow_nan=False))), a)
+    big = np.random.default_rng(1).normal(size=(40, 3)) * 1e5
+    big[3, 1] = np.inf
+    enc = codec.encode_array(big, binary=True)
+    assert isinstance(enc, dict) and same(codec.decode_array(json.loads(json.dumps(enc)), ndim=2), big)
+    assert isinstance(codec.encode_array(big[:2], binary=True), list)  # small arrays stay readable
+    with pytest.raises(ValueError, match="'<f4'"):
+        codec.decode_array({**enc, "dtype": "<f4"})
     with pytest.raises(ValueError, match="expected 1"):
         codec.decode_array([[1.0]], ndim=1)
     with pytest.raises(ValueError, match="'infinity'"):
@@ -217,12 +224,16 @@ def test_mcap_round_trip_from_bytesio(system, tmp_path):
     state_schema = json.loads(schemas[TOPICS["state"]].data)
     assert set(info.state_names) <= set(state_schema["properties"])
     # the JSON messages rebuild the records and GP snapshots exactly
-    got_recs, got_gps, states = [], {}, []
+    got_recs, got_gps, states, prev = [], {}, [], {}
     for _s, ch, msg in reader.iter_messages(topics=[TOPICS["record"], TOPICS["gp"], TOPICS["state"]]):
         d = json.loads(msg.data)
         if ch.topic == TOPICS["record"]:
             got_recs.append(codec.record_from_json(d))
         elif ch.topic == TOPICS["gp"]:
+            for key in ("grid", "truth"):  # written once, then "same as before"
+                assert d[f"same_{key}"] == (d["after_step"] >= 0)
+                d[key] = prev[key] if d[f"same_{key}"] else d[key]
+                prev[key] = d[key]
             got_gps[d["after_step"]] = codec.gp_from_json(d)
         else:
             states.append(d)

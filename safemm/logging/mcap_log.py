@@ -13,7 +13,7 @@ topic              schema                     content
 /telemetry         safemm.Telemetry (JSON)    mode, planning time, containment, GP size
 /scene/static      foxglove.SceneUpdate       safe, goal and unsafe boxes (main plane)
 /scene/plan        foxglove.SceneUpdate       plan tube, enclosures, predicted box
-/scene/path        foxglove.SceneUpdate       the plant's trajectory (LinePrimitive)
+/scene/path        foxglove.SceneUpdate       the plant's trajectory, one LinePrimitive a step
 /tf                foxglove.FrameTransform    ``world`` -> ``plant`` on the main plane
 /log               foxglove.Log               events and mode changes
 /camera            foxglove.CompressedImage   MuJoCo frames (JPEG)
@@ -216,9 +216,10 @@ class McapLogger:
         self.info: RunInfo | None = None
         self._t0_ns = time.time_ns()
         self._last_flush = time.monotonic()
-        self._path: list[np.ndarray] = []
+        self._path_end: np.ndarray | None = None
         self._mode: str | None = None
         self._t_last = 0.0
+        self._gp_static: dict[str, np.ndarray | None] = {}
         self._ended = False
 
     # -- helpers ---------------------------------------------------------------------------
@@ -287,14 +288,29 @@ class McapLogger:
                                        cubes=_cubes(lo, hi, dims, ext, thick, 0.0, _color((220, 40, 40), 0.6))))
         self._ch_static.log(fm.SceneUpdate(entities=ents), log_time=self._ns(0.0))
         x0 = np.asarray(info.x0, float)
-        self._path = [x0[dims][None]]
+        self._path_end = x0[dims][None]
         self._ch_state.log({"k": 0, "t": 0.0, **{n: float(v) for n, v in zip(info.state_names, x0)}}, log_time=self._ns(0.0))
         self._tf(0.0, x0)
         self._log(0.0, fm.LogLevel.Info, f"run {info.scenario} started ({info.system}, {info.plant} plant)")
         if gp is not None:
-            self._ch_gp.log({"after_step": -1, **codec.gp_to_json(gp)}, log_time=self._ns(0.0))
+            self._log_gp(-1, 0.0, gp)
         self._writer.flush()
         self._last_flush = time.monotonic()
+
+    def _log_gp(self, after_step: int, t: float, gp: GPSnapshot) -> None:
+        """GP snapshot as JSON; the grid and the truth only when they changed (``null``
+        with ``same_grid`` / ``same_truth`` true means "as in the previous message")."""
+        d = {"after_step": after_step, **codec.gp_to_json(gp)}
+        for key in ("grid", "truth"):
+            cur = getattr(gp, key)
+            prev = self._gp_static.get(key)
+            same = cur is not None and prev is not None and prev.shape == np.shape(cur) and np.array_equal(prev, cur)
+            d[f"same_{key}"] = bool(same)
+            if same:
+                d[key] = None
+            else:
+                self._gp_static[key] = None if cur is None else np.array(cur, dtype=float)
+        self._ch_gp.log(d, log_time=self._ns(t))
 
     def _tf(self, t: float, x: np.ndarray) -> None:
         info = self.info
@@ -341,13 +357,17 @@ class McapLogger:
                                    cubes=_cubes(record.predicted_lo, record.predicted_hi, dims, ext, thick * 1.5, thick * 1.5, _color((0, 0, 0), 0.7))))
         deletions = None if record.enc_lo is not None and record.enc_hi is not None else [fm.SceneEntityDeletion(timestamp=stamp, id="enclosures")]
         self._ch_plan.log(fm.SceneUpdate(deletions=deletions, entities=ents), log_time=ns)
-        self._path.append(np.asarray(record.plant_path, float)[:, dims])
-        pts = np.vstack(self._path)
+        # one entity per step (id path/<k>, from the previous step's end): Foxglove keeps
+        # them all, so the message size does not grow with the run
+        seg = np.asarray(record.plant_path, float)[:, dims]
+        pts = np.vstack([self._path_end, seg]) if self._path_end is not None else seg
+        self._path_end = seg[-1:]
         line = fm.LinePrimitive(
             type=fm.LinePrimitiveLineType.LineStrip, thickness=2.0, scale_invariant=True,
             points=[fm.Point3(x=float(p[0]), y=float(p[1]), z=2 * thick) for p in pts], color=_color((30, 30, 30), 1.0),
         )
-        self._ch_path.log(fm.SceneUpdate(entities=[fm.SceneEntity(timestamp=stamp, frame_id="world", id="path", lines=[line])]), log_time=ns)
+        entity = fm.SceneEntity(timestamp=stamp, frame_id="world", id=f"path/{record.k}", lines=[line])
+        self._ch_path.log(fm.SceneUpdate(entities=[entity]), log_time=ns)
         self._tf(t, np.asarray(record.x, float))
         if record.mode != self._mode:
             level = fm.LogLevel.Warning if record.mode == "fallback" else fm.LogLevel.Info
@@ -368,7 +388,7 @@ class McapLogger:
         self._ch_state.log({"k": int(record.k) + 1, "t": t1, **{n: float(v) for n, v in zip(info.state_names, x1)}}, log_time=self._ns(t1))
         self._tf(t1, x1)
         if gp is not None:
-            self._ch_gp.log({"after_step": int(record.k), **codec.gp_to_json(gp)}, log_time=self._ns(t1))
+            self._log_gp(int(record.k), t1, gp)
         self._t_last = t1
         self._maybe_flush()
 

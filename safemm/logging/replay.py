@@ -126,6 +126,7 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
         run.truncated = True
     records: list[dict] = []
     gps: dict[int, GPSnapshot] = {}
+    gp_static: dict[str, object] = {"grid": None, "truth": None}
     frames_by_time: dict[int, bytes] = {}
     wanted = [TOPICS[k] for k in ("info", "record", "gp", "camera")]
     try:
@@ -138,6 +139,11 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
                 records.append(d)
             elif channel.topic == TOPICS["gp"]:
                 d = json.loads(msg.data)
+                for key in ("grid", "truth"):
+                    if d.get(f"same_{key}"):
+                        d[key] = gp_static[key]
+                    else:
+                        gp_static[key] = d.get(key)
                 gps[int(d.get("after_step", -1))] = codec.gp_from_json(d)
             elif channel.topic == TOPICS["camera"]:
                 fields = _protobuf_fields(msg.data)
