@@ -219,9 +219,12 @@ def test_car_lost_share_depends_on_position_not_on_command():
 
 
 def test_car_follows_the_bicycle_on_a_moderate_manoeuvre(car):
-    """Tolerance: the measured worst deviation of this class of manoeuvre (speeds up to
-    2 m/s, steering jumps up to 0.3 rad; ``python -m safemm.plants.mismatch``) is about
-    0.018 m in X and Y, 0.004 rad in psi and 0.04 m/s in v; allow twice that."""
+    """Speeds up to 2 m/s, steering jumps up to 0.3 rad, 2 s without restarting the
+    bicycle. Measured on this manoeuvre: 0.005 m (X), 0.008 m (Y), 0.0016 rad, 0.039 m/s;
+    ``python -m safemm.plants.mismatch`` gives per-step worst 0.014 m, 0.009 m, 0.004 rad,
+    0.11 m/s for speeds <= 2 m/s and jumps <= 0.6 rad. The tolerance is about twice this
+    manoeuvre's measurement: the steering servos' 15 ms transient and the tyres' soft
+    contacts are the mismatch (the straight-line test holds v to 2e-3)."""
     ode = OdePlant(car.system, car.truth, car.h, path_points=car.substeps + 1)
     x0 = np.array([-1.5, 0.0, 0.0, 0.0])
     car.reset(x0)
@@ -232,7 +235,7 @@ def test_car_follows_the_bicycle_on_a_moderate_manoeuvre(car):
         worst = np.maximum(worst, np.abs(a.path - b.path).max(axis=0))
         if a.w_obs is not None:
             assert abs(a.w_obs[0] - car.truth(a.z_obs)[0]) <= 0.01
-    assert np.all(worst <= [0.04, 0.04, 0.008, 0.08]), worst
+    assert np.all(worst <= [0.02, 0.02, 0.005, 0.08]), worst
     assert car.warnings == 0
 
 

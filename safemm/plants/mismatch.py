@@ -23,7 +23,14 @@ import numpy as np
 from safemm.plants.car import CarPlant
 from safemm.plants.ode import OdePlant
 
-__all__ = ["StepDeviation", "random_manoeuvre", "step_deviations", "main"]
+__all__ = [
+    "StepDeviation",
+    "random_manoeuvre",
+    "step_deviations",
+    "footprint_mix_error",
+    "patch_error",
+    "main",
+]
 
 SPEED_CLASSES = (1.0, 2.0, 3.0, 5.0)
 """Upper edges of the speed classes of the report (m/s)."""
@@ -127,6 +134,39 @@ def summarise(records: list[StepDeviation]) -> str:
     return "\n".join(lines)
 
 
+def footprint_mix_error(plant: CarPlant, headings: int = 8) -> float:
+    """Largest ``|sum_i s_i g(wheel_i) - g(X, Y)|`` over the road and ``headings`` yaw
+    angles, ``s_i`` the static load shares: how far a drive scaled by each wheel's own
+    patch would put the lost share from ``g`` at the reference point (continuous map)."""
+    from safemm.plants.car import LOAD_SHARE, WHEELS
+    from safemm.plants.truths import reference_ice
+
+    g_map = reference_ice()
+    xs, ys = np.meshgrid(np.linspace(-2, 7, 91), np.linspace(-5, 5, 101), indexing="ij")
+    ref = g_map(np.stack([xs, ys], -1))[..., 0]
+    worst = 0.0
+    for psi in np.linspace(0, np.pi, headings, endpoint=False):
+        c, s = np.cos(psi), np.sin(psi)
+        mix = np.zeros_like(ref)
+        for w in WHEELS:
+            dx, dy = plant._wheel_xy[w]
+            pts = np.stack([xs + c * dx - s * dy, ys + s * dx + c * dy], -1)
+            mix += LOAD_SHARE[w] * g_map(pts)[..., 0]
+        worst = max(worst, float(np.abs(mix - ref).max()))
+    return worst
+
+
+def patch_error(plant: CarPlant) -> tuple[float, float]:
+    """RMS and max of ``plant.truth - reference_ice`` on a fine grid of the road (X in
+    [-2, 7], Y in [-5, 5]): the quantisation the patches add to the continuous map."""
+    from safemm.plants.truths import reference_ice
+
+    xs, ys = np.meshgrid(np.linspace(-2, 7, 361), np.linspace(-5, 5, 401), indexing="ij")
+    z = np.stack([xs, ys], -1)
+    d = plant.truth(z)[..., 0] - reference_ice()(z)[..., 0]
+    return float(np.sqrt(np.mean(d**2))), float(np.abs(d).max())
+
+
 def main(argv: list[str] | None = None) -> None:
     """Command line; prints the report."""
     parser = argparse.ArgumentParser(description="MuJoCo car vs kinematic bicycle mismatch")
@@ -140,6 +180,9 @@ def main(argv: list[str] | None = None) -> None:
         x0, us = random_manoeuvre(rng, plant)
         records += step_deviations(plant, x0, us)
     print(summarise(records))
+    rms, worst = patch_error(plant)
+    print(f"patch truth - continuous ice map: rms {rms:.4f}, max {worst:.4f}")
+    print(f"per-wheel friction drive, lost share vs g(X, Y): max {footprint_mix_error(plant):.4f}")
     print(f"MuJoCo warnings: {plant.warnings}")
     plant.close()
 
