@@ -148,8 +148,8 @@ def _emb(code, prm, gpi, tab1, tab2, lo, hi, u, res, slo, shi, zlo, zhi, wlo, wh
 
 
 @njit(cache=True, error_model="numpy")
-def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
-         out_lo, out_hi, enc_lo, enc_hi, cert):
+def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter, guess_pad,
+         contractions, out_lo, out_hi, enc_lo, enc_hi, cert):
     """Certified rollout of sequence ``s`` (the frozen-slope step of safemm.reach)."""
     D = U.shape[1]
     n = x0lo.shape[0]
@@ -180,7 +180,7 @@ def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
         for i in range(n):
             a = lo0[i] + tau * min(slo[i], 0.0)
             b = hi0[i] + tau * max(shi[i], 0.0)
-            pad = 0.1 * (b - a) + 1e-9 * (1.0 + abs(a) + abs(b))
+            pad = guess_pad * (b - a) + 1e-9 * (1.0 + abs(a) + abs(b))
             elo[i] = a - pad
             ehi[i] = b + pad
         ok = False
@@ -202,6 +202,20 @@ def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
                     elo[i] = nlo - pad
                 if chi[i] > ehi[i]:
                     ehi[i] = nhi + pad
+        if ok:
+            for _ in range(contractions):
+                # re-evaluate on the verified candidate (inclusion monotone: it verifies)
+                for i in range(n):
+                    elo[i] = clo[i]
+                    ehi[i] = chi[i]
+                _emb(code, prm, gpi, tab1, tab2, elo, ehi, u, res, slo, shi, zlo, zhi, wlo, whi, ib)
+                for i in range(n):
+                    clo[i] = lo0[i] + tau * min(slo[i], 0.0)
+                    chi[i] = hi0[i] + tau * max(shi[i], 0.0)
+                    if clo[i] < elo[i] or chi[i] > ehi[i]:
+                        ok = False
+                if not ok:
+                    break
         if not ok:
             cert[s] = False
             for jj in range(j, D * S):
@@ -219,14 +233,15 @@ def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
-def _rollout(code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
-             out_lo, out_hi, enc_lo, enc_hi, cert):
+def _rollout(code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter, guess_pad,
+             contractions, out_lo, out_hi, enc_lo, enc_hi, cert):
     for s in prange(U.shape[0]):
-        _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
-             out_lo, out_hi, enc_lo, enc_hi, cert)
+        _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter, guess_pad,
+             contractions, out_lo, out_hi, enc_lo, enc_hi, cert)
 
 
-def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max_iter):
+def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max_iter,
+        guess_pad, contractions):
     """Run the compiled certified rollout; returns ``lo, hi, enc_lo, enc_hi, certified``."""
     N, D, _ = U.shape
     n = x0lo.shape[0]
@@ -270,6 +285,8 @@ def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max
         float(tau),
         residual,
         int(max_iter),
+        float(guess_pad),
+        int(contractions),
         out_lo,
         out_hi,
         enc_lo,
@@ -277,3 +294,55 @@ def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max
         cert,
     )
     return out_lo, out_hi, enc_lo, enc_hi, cert
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def _score(lo, hi, plo, phi, cert, t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, S, mode,
+           alt, viol, cost):
+    """Constraint violation and cost of every rolled-out sequence (twin of
+    ``Planner.violation`` and the goal / altitude branches of ``Planner.objective``)."""
+    N, K1, n = lo.shape
+    nu = u_lo.shape[0]
+    for s in prange(N):
+        v = 0.0
+        for i in range(n):
+            if t_w[i] < np.inf:
+                w = t_w[i] if t_w[i] > 0 else 1.0
+                v += (max(t_lo[i] - lo[s, K1 - 1, i], 0.0) + max(hi[s, K1 - 1, i] - t_hi[i], 0.0)) / w
+        if not (v < 1e300):
+            v = 1e6
+        tot = 0.0
+        for j in range(plo.shape[1]):
+            worst = -np.inf
+            for k in range(nu):
+                depth = np.inf
+                for i in range(n):
+                    if u_w[k, i] < np.inf:
+                        sc = u_w[k, i] if u_w[k, i] > 0 else 1.0
+                        d = min(phi[s, j, i] - u_lo[k, i], u_hi[k, i] - plo[s, j, i]) / sc
+                        if d < depth:
+                            depth = d
+                if depth >= 0:
+                    hit = depth + 1e-3
+                    if hit > worst:
+                        worst = hit
+            if worst > 0:
+                tot += worst
+        if not (tot < 1e300):
+            tot = 1e6
+        v += tot
+        if not cert[s]:
+            v += 1e6
+        viol[s] = v
+        c = 0.0
+        for d in range(0, K1, S):
+            if mode == 0:  # eq. (21)
+                acc = 0.0
+                for ii in range(dims.shape[0]):
+                    i = dims[ii]
+                    e = 0.5 * (lo[s, d, i] + hi[s, d, i]) - centre[i]
+                    acc += e * e
+                c += math.sqrt(acc)
+            else:  # altitude explore cost
+                c -= 0.5 * (lo[s, d, alt] + hi[s, d, alt])
+        cost[s] = c

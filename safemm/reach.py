@@ -61,6 +61,14 @@ __all__ = [
 
 METHODS = ("certified", "rk4")
 
+GUESS_PAD = 0.5
+"""First guess of a sub-step's enclosure: the Euler box of the previous slopes widened by
+this share of its width on each side (generous, so that it usually verifies at once)."""
+CONTRACTIONS = 1
+"""Contractions after verification (each re-evaluates the slopes on the verified
+candidate, which is inside the enclosure; measured: one brings the end boxes within 2 %
+of the fixed point, 25 % tighter than none, benchmarks/bench_reach.py)."""
+
 
 class DisturbanceBound(Protocol):
     """Bounds ``[w_lo, w_hi]`` of the unknown function over boxes of its inputs."""
@@ -201,16 +209,19 @@ def _slopes(system, bound, lo, hi, u, residual):
     return s_lo, s_hi
 
 
-def _certified_substep(system, bound, lo0, hi0, u, tau, residual, max_iter, s_lo, s_hi):
+def _certified_substep(system, bound, lo0, hi0, u, tau, residual, max_iter, s_lo, s_hi,
+                       guess_pad=None, contractions=None):
     """One frozen-slope step (module docstring) from the box ``[lo0, hi0]``.
 
     ``s_lo, s_hi`` seed the first guess of the enclosure (the slopes at the start box,
     or those verified on the previous sub-step's enclosure). Returns the end box, the
     enclosure, the slopes verified on it and the mask of rows that verified.
     """
+    guess_pad = GUESS_PAD if guess_pad is None else guess_pad
+    contractions = CONTRACTIONS if contractions is None else contractions
     c_lo = lo0 + tau * np.minimum(s_lo, 0.0)
     c_hi = hi0 + tau * np.maximum(s_hi, 0.0)
-    pad = 0.1 * (c_hi - c_lo) + 1e-9 * (1.0 + np.abs(c_lo) + np.abs(c_hi))
+    pad = guess_pad * (c_hi - c_lo) + 1e-9 * (1.0 + np.abs(c_lo) + np.abs(c_hi))
     e_lo, e_hi = c_lo - pad, c_hi + pad
     n_rows = lo0.shape[0]
     ok = np.zeros(n_rows, dtype=bool)
@@ -240,6 +251,17 @@ def _certified_substep(system, bound, lo0, hi0, u, tau, residual, max_iter, s_lo
         pad = 0.2 * (n_hi - n_lo) + 1e-9 * (1.0 + np.abs(n_lo) + np.abs(n_hi))
         e_lo = np.where(bad & (c_lo < e_lo), n_lo - pad, e_lo)
         e_hi = np.where(bad & (c_hi > e_hi), n_hi + pad, e_hi)
+    for _ in range(contractions):
+        # Contraction: the verified candidate lies inside its enclosure, so the slopes on
+        # it are tighter (inclusion monotonicity) and its own candidate lies inside it.
+        s_lo, s_hi = _slopes(system, bound, g_lo, g_hi, u, residual)
+        c_lo = lo0 + tau * np.minimum(s_lo, 0.0)
+        c_hi = hi0 + tau * np.maximum(s_hi, 0.0)
+        good = ok & np.all((c_lo >= g_lo) & (c_hi <= g_hi), axis=-1)
+        f_lo[good] = lo0[good] + tau * s_lo[good]
+        f_hi[good] = hi0[good] + tau * s_hi[good]
+        g_lo[good], g_hi[good] = c_lo[good], c_hi[good]
+        v_lo[good], v_hi[good] = s_lo[good], s_hi[good]
     bad = ~ok
     if bad.any():
         # Keep finite numbers flowing for the failed rows (they are flagged and set to
@@ -362,7 +384,8 @@ def reach_tube(
         code, prm = system.kernel()
         res = np.zeros(system.n) if r is None else r
         lo, hi, enc_lo, enc_hi, cert = _kernels.run(
-            code, prm, system.gp_inputs, bound, box0.lo, box0.hi, u, substeps, tau, res, max_iter
+            code, prm, system.gp_inputs, bound, box0.lo, box0.hi, u, substeps, tau, res, max_iter,
+            GUESS_PAD, CONTRACTIONS,
         )
         return Tube(lo, hi, enc_lo, enc_hi, cert, t, substeps, method)
 

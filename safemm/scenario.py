@@ -394,6 +394,10 @@ class Scenario:
     """Safe box ``X_s``, the backup policy's terminal set, dimension n (state units)."""
     goal: Box
     """Goal box, dimension n (state units); the episode ends when the state is in it."""
+    terminal: Box | None = None
+    """Terminal box of the explore problem, a subset of the safe box from which the
+    safety controller is known to keep the system safe (state units). None: the safe
+    box itself, as in the paper."""
     unsafe: tuple[Box, ...] = ()
     """Unsafe boxes ``X_u``, each of dimension n (state units), free components infinite."""
     gp: GPConfig
@@ -455,6 +459,10 @@ class Scenario:
             value = getattr(self, name)
             if not isinstance(value, Box):
                 raise ScenarioTypeError(f"{name} must be a Box, got {type(value).__name__}")
+        if self.terminal is not None and not isinstance(self.terminal, Box):
+            raise ScenarioTypeError(
+                f"terminal must be a Box, got {type(self.terminal).__name__}"
+            )
         unsafe = tuple(_seq(self.unsafe, "unsafe"))
         for i, b in enumerate(unsafe):
             if not isinstance(b, Box):
@@ -612,6 +620,12 @@ def validate(s: Scenario) -> None:
         if np.all(s.safe.lo < b.hi) and np.all(b.lo < s.safe.hi):
             raise ScenarioError(f"the safe box {s.safe!r} overlaps unsafe[{i}] = {b!r}")
 
+    # explore terminal box
+    if s.terminal is not None:
+        _box_check(s.terminal, n, "terminal", names)
+        if not s.safe.contains(s.terminal):
+            raise ScenarioError(f"the terminal box {s.terminal!r} is not inside the safe box {s.safe!r}")
+
     # goal
     for i, b in enumerate(s.unsafe):
         if b.contains(s.goal):
@@ -702,7 +716,7 @@ _TOP_REQUIRED = (
 )  # fmt: skip
 _TOP_OPTIONAL = (
     "description", "units", "system_params", "truth_seed", "scene", "physics_dt",
-    "seed", "input_box", "unsafe", "planner",
+    "seed", "input_box", "unsafe", "planner", "terminal",
 )  # fmt: skip
 _GP_REQUIRED = ("sigma_f", "length_scale", "sigma_n", "domain_lo", "domain_hi")
 _GP_OPTIONAL = ("beta", "bound", "cells")
@@ -813,7 +827,8 @@ def scenario_from_dict(data: dict) -> Scenario:
     kwargs = {
         k: d[k]
         for k in _TOP_REQUIRED + _TOP_OPTIONAL
-        if k in d and k not in ("gp", "cost", "planner", "safe", "goal", "unsafe", "input_box")
+        if k in d
+        and k not in ("gp", "cost", "planner", "safe", "goal", "unsafe", "input_box", "terminal")
     }
     kwargs.update(
         system_params=params,
@@ -821,6 +836,7 @@ def scenario_from_dict(data: dict) -> Scenario:
         input_box=input_box,
         safe=_parse_box(d["safe"], "safe", names),
         goal=_parse_box(d["goal"], "goal", names),
+        terminal=_parse_box(d["terminal"], "terminal", names) if "terminal" in d else None,
         unsafe=tuple(
             _parse_unsafe(b, f"unsafe[{i}]", names)
             for i, b in enumerate(_seq(d.get("unsafe", []), "unsafe"))
@@ -856,7 +872,7 @@ def scenario_to_dict(s: Scenario) -> dict:
         v = getattr(s, f.name)
         if v is None:
             continue
-        if f.name in ("input_box", "safe", "goal"):
+        if f.name in ("input_box", "safe", "goal", "terminal"):
             v = _box_out(v)
         elif f.name == "unsafe":
             v = [

@@ -1,0 +1,459 @@
+"""Algorithm 1 in closed loop: the controller, the plant and the learner, step by step.
+
+    controller = SafeController(planner, safety, ...)   # Pi_0 = all safety actions
+    decision = controller.step(x, bound, gp)           # goal, explore or fallback
+    outcome = plant.step(decision.action)              # hold for h (or feedback)
+    gp.update(outcome.z_obs, outcome.w_obs)            # one observation per step
+
+:func:`run_scenario` wires a :class:`~safemm.scenario.Scenario` into that loop, streams
+every step to the loggers and returns the run's summary.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from safemm.box import Box
+from safemm.planner import CostSpec, PlanResult, Planner, SearchConfig
+from safemm.reach import Tube, inside, intersects_any, reach_tube
+from safemm.records import GPSnapshot, RunInfo, StepRecord
+from safemm.safety import make_safety
+from safemm.tables import TabulatedBound
+
+__all__ = ["SAFETY", "Decision", "SafeController", "Episode", "build_episode", "run_scenario"]
+
+SAFETY = None
+"""Marker of a safety action ``pi_safe`` inside a saved plan."""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What Algorithm 1 decided at one step."""
+
+    mode: str
+    """``"goal"``, ``"explore"`` or ``"fallback"``."""
+    action: np.ndarray | Callable
+    """Input held for the step, or the safety feedback law (``hold == "continuous"``)."""
+    plan: list
+    """The plan ``Pi_k`` in force (arrays, and :data:`SAFETY` for safety actions)."""
+    result: PlanResult | None
+    """The solve that produced a new plan this step (None when none did)."""
+    tried: tuple[PlanResult, ...]
+    """Every solve of this step (goal, then explore)."""
+    solve_s: float
+    """Planning time of the step (s)."""
+    events: tuple[str, ...]
+
+
+class SafeController:
+    """Algorithm 1 (section IV-B).
+
+    Parameters
+    ----------
+    planner : Planner
+        Both MPC problems (eq. (12)).
+    safety : callable
+        ``pi_safe`` (:mod:`safemm.safety`).
+    """
+
+    def __init__(self, planner: Planner, safety) -> None:
+        self.planner = planner
+        self.safety = safety
+        self.plan: list = [SAFETY] * planner.horizon  # line 1: Pi_0 = {pi_safe, ...}
+        self.committed = False
+        self.last_mode: str | None = None
+        self._best: dict[str, np.ndarray] = {}  # last best sequence of each problem
+
+    def step(self, x, bound, sd_fn=None) -> Decision:
+        """One pass of lines 3-11 of Algorithm 1 from the measured state ``x``."""
+        t0 = time.perf_counter()
+        events: list[str] = []
+        tried: list[PlanResult] = []
+        result = None
+        if self.committed:
+            # a certified goal plan is being executed whole (line 5); no more planning
+            self.plan = self.plan[1:] + [SAFETY]
+            mode = "goal"
+        else:
+            warm = self._warm()
+            res = self.planner.solve(  # line 3
+                x, bound, "goal", sd_fn=sd_fn, warm=self._shifted("goal", warm), seeds=[warm]
+            )
+            tried.append(res)
+            self._best["goal"] = res.inputs
+            if res.feasible:
+                self.plan, self.committed, mode, result = list(res.inputs), True, "goal", res
+                events.append(f"goal plan certified (cost {res.cost:.3g}); executing it whole")
+            else:
+                res = self.planner.solve(  # line 7
+                    x, bound, "explore", sd_fn=sd_fn, warm=warm,
+                    seeds=[self._shifted("explore", None)],
+                )
+                tried.append(res)
+                self._best["explore"] = res.inputs
+                if res.feasible:
+                    self.plan, mode, result = list(res.inputs), "explore", res  # line 9
+                else:
+                    self.plan = self.plan[1:] + [SAFETY]  # line 11
+                    mode = "fallback"
+                    events.append(
+                        f"goal and explore infeasible (violation {res.violation:.3g}); "
+                        "shifting the saved plan"
+                    )
+        if mode != self.last_mode:
+            events.append(f"mode {self.last_mode} -> {mode}")
+        self.last_mode = mode
+        first = self.plan[0]
+        action = self.safety if first is SAFETY else np.asarray(first, float)
+        if first is SAFETY and getattr(self.safety, "hold", "step") == "step":
+            action = self.safety(x)
+        return Decision(mode, action, list(self.plan), result, tuple(tried),
+                        time.perf_counter() - t0, tuple(events))
+
+    def _shifted(self, mode: str, default):
+        """The last best sequence of ``mode``'s problem shifted by one step."""
+        best = self._best.get(mode)
+        if best is None:
+            return default
+        return np.vstack([best[1:], best[-1:]])
+
+    def _warm(self):
+        """The saved plan shifted by one, as the search's starting point."""
+        rest = [p for p in self.plan[1:] if p is not SAFETY]
+        if not rest:
+            return None
+        seq = rest + [rest[-1]] * (self.planner.horizon - len(rest))
+        return np.array(seq)
+
+
+@dataclass
+class Episode:
+    """Everything a run needs, built from a scenario by :func:`build_episode`."""
+
+    scenario: object
+    system: object
+    plant: object
+    gp: object
+    planner: Planner
+    controller: SafeController
+    info: RunInfo
+    domain: Box
+    cells: tuple[int, ...]
+
+
+def _table_cells(domain: Box, cells) -> tuple[int, ...]:
+    if cells is not None:
+        return tuple(int(c) for c in np.broadcast_to(cells, (domain.dim,)))
+    return (2000,) if domain.dim == 1 else (120, 120)
+
+
+def build_episode(scn, *, plant=None, render: bool = False) -> Episode:
+    """Build the system, plant, learner, planner and controller of a scenario."""
+    from safemm.gp import GPLearner
+    from safemm.plants import make_plant
+
+    system = scn.system_obj()
+    if plant is None:
+        plant = make_plant(
+            scn.plant,
+            system.name,
+            h=scn.h,
+            truth=scn.truth,
+            truth_seed=scn.truth_seed,
+            scene=scn.scene,
+            physics_dt=scn.physics_dt,
+            system=system,
+            render=render,
+        )
+    g = scn.gp
+    gp = GPLearner(
+        sigma_f=g.sigma_f,
+        length_scale=g.length_scale,
+        sigma_n=g.sigma_n,
+        beta=g.beta,
+        domain_lo=g.domain_lo,
+        domain_hi=g.domain_hi,
+        cells=g.cells,
+        mode=g.bound,
+    )
+    z0 = np.array(scn.initial_observations, dtype=float)
+    gp.fit(z0, np.array([plant.observe_at(z) for z in z0]))
+    domain = Box(g.domain_lo, g.domain_hi)
+    c = scn.cost
+    p = scn.planner
+    planner = Planner(
+        system=system,
+        h=scn.h,
+        horizon=scn.horizon,
+        substeps=scn.substeps,
+        goal=scn.goal,
+        safe=scn.terminal if getattr(scn, "terminal", None) is not None else scn.safe,
+        unsafe=tuple(scn.unsafe),
+        input_box=scn.input_box,
+        cost=CostSpec(c.explore, c.goal_dims, c.explore_dims, c.alpha, c.altitude_index),
+        search=SearchConfig(
+            candidates=p.candidates, iterations=p.iterations, elite=p.elite, integrator=p.integrator
+        ),
+        residual=None if p.residual is None else np.asarray(p.residual, float),
+        seed=scn.seed,
+    )
+    wind = (lambda z: gp.predict(z)[0]) if system.name == "quadrotor" else None
+    safety = make_safety(system, scn.h, scn.input_box, scn.safe, wind=wind)
+    controller = SafeController(planner, safety)
+    plane = (0, 1) if system.name == "car" else (0, 2)
+    extra = ((2, 3),) if system.name == "car" else ((1, 3), (4, 5))
+    from safemm.scenario import scenario_to_dict
+
+    info = RunInfo(
+        scenario=scn.name,
+        plant=scn.plant,
+        system=system.name,
+        state_names=system.state_names,
+        state_units=system.state_units,
+        input_names=system.input_names,
+        input_units=system.input_units,
+        disturbance_names=system.disturbance_names,
+        gp_inputs=system.gp_inputs,
+        h=scn.h,
+        horizon=scn.horizon,
+        substeps=scn.substeps,
+        safe=scn.safe,
+        goal=scn.goal,
+        unsafe=tuple(scn.unsafe),
+        input_box=scn.input_box,
+        x0=np.array(scn.x0, float),
+        beta=g.beta,
+        plane=plane,
+        extra_planes=extra,
+        config=scenario_to_dict(scn),
+        mjcf_path=getattr(plant, "scene_path", None),
+    )
+    return Episode(scn, system, plant, gp, planner, controller, info, domain,
+                   _table_cells(domain, g.cells))
+
+
+def _bound_for(ep: Episode):
+    """The disturbance bound the planner uses this step: cell tables of the certified GP
+    bound (compiled rollout), or the GP itself in reference mode (the paper's sampling)."""
+    if ep.scenario.gp.bound == "reference":
+        return ep.gp
+    return TabulatedBound.from_bound(ep.gp, ep.domain, ep.cells)
+
+
+def _snapshot(ep: Episode, tube_lo, tube_hi, bound) -> GPSnapshot:
+    snap = ep.gp.snapshot()
+    truth = np.asarray(ep.plant.truth(snap.grid), float).reshape(snap.mean.shape)
+    idx = list(ep.system.gp_inputs)
+    blo = bhi = wlo = whi = None
+    if tube_lo is not None and np.all(np.isfinite(tube_lo)):
+        blo, bhi = tube_lo[:, idx], tube_hi[:, idx]
+        wlo, whi = bound.box_bounds(blo, bhi)
+    return GPSnapshot(snap.grid, snap.grid_shape, snap.mean, snap.sd, snap.beta, truth,
+                      snap.z_obs, snap.w_obs, blo, bhi, wlo, whi)
+
+
+def _percentile(values, q) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.enabled = total, enabled and sys.stderr.isatty()
+
+    def update(self, k: int, mode: str, solve_s: float) -> None:
+        if self.enabled:
+            done = int(30 * (k + 1) / self.total)
+            sys.stderr.write(
+                f"\r[{'#' * done}{'.' * (30 - done)}] step {k + 1}/{self.total} "
+                f"{mode:<8} solve {solve_s * 1e3:7.1f} ms"
+            )
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def run_scenario(
+    scn,
+    *,
+    loggers: Iterable = (),
+    steps: int | None = None,
+    plant=None,
+    render: bool = False,
+    progress: bool = True,
+    on_step: Callable[[StepRecord], None] | None = None,
+) -> dict:
+    """Run Algorithm 1 on a scenario until the goal box is reached or the step limit.
+
+    Every step is passed to each logger (``RunLogger``) and to ``on_step``. On Ctrl-C or
+    an exception the loggers are still closed with the summary so far
+    (``summary["interrupted"] = True``), then the exception propagates.
+
+    Returns
+    -------
+    dict
+        The run's summary (see the README's ``--summary-json``).
+    """
+    loggers = list(loggers)
+    ep = build_episode(scn, plant=plant, render=render)
+    limit = scn.max_steps if steps is None else int(steps)
+    if limit < 1:
+        raise ValueError(f"the step limit must be positive, got {limit}")
+    system, gp, ctl = ep.system, ep.gp, ep.controller
+    x = ep.plant.reset(np.array(scn.x0, float))
+    records: list[StepRecord] = []
+    summary = _summary(ep, records, reached=False, interrupted=False)
+    bound = _bound_for(ep)
+    for lg in loggers:
+        lg.begin(ep.info, _snapshot(ep, None, None, bound))
+    bar = _Progress(limit, progress)
+    try:
+        reached = bool(ep.info.goal.contains(x))
+        k = 0
+        while not reached and k < limit:
+            t_step = time.perf_counter()
+            sd_fn = lambda z: gp.predict(z)[1]  # noqa: E731  (eq. (22)'s sigma)
+            dec = ctl.step(x, bound, sd_fn)
+            rec = _execute(ep, k, x, dec, bound, t_step)
+            records.append(rec)
+            x = rec.x_next
+            reached = bool(ep.info.goal.contains(x))
+            bound = _bound_for(ep)  # the GP was updated in _execute
+            snap = _snapshot(ep, rec.tube_lo, rec.tube_hi, bound)
+            for lg in loggers:
+                lg.log_step(rec, snap)
+            if on_step is not None:
+                on_step(rec)
+            bar.update(k, dec.mode, dec.solve_s)
+            k += 1
+        summary = _summary(ep, records, reached=reached, interrupted=False)
+    except BaseException as exc:
+        summary = _summary(ep, records, reached=False, interrupted=True)
+        summary["error"] = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        bar.close()
+        for lg in loggers:
+            try:
+                lg.end(summary)
+            except Exception as exc:  # a failing logger must not hide the others
+                sys.stderr.write(f"logger {type(lg).__name__} failed to close: {exc}\n")
+        ep.plant.close()
+    return summary
+
+
+def _plan_tube(ep: Episode, x, dec: Decision, bound) -> Tube | None:
+    """The sound tube of the plan in force (for the record): the solve's own tube, or,
+    for a shifted plan, the rollout of its leading concrete actions."""
+    if dec.result is not None and dec.mode != "goal" or (dec.result is not None):
+        return dec.result.tube
+    seq = []
+    for p in dec.plan:
+        if p is SAFETY:
+            break
+        seq.append(np.asarray(p, float))
+    if not seq and not callable(dec.action):
+        seq = [np.asarray(dec.action, float)]
+    if not seq:
+        return None
+    return ep.planner.rollout(x, bound, np.array(seq)[None])
+
+
+def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> StepRecord:
+    system, plant, gp, info = ep.system, ep.plant, ep.gp, ep.info
+    tube = _plan_tube(ep, x, dec, bound)
+    S = info.substeps
+    predicted = None
+    if not callable(dec.action):
+        if tube is not None and dec.plan[0] is not SAFETY and tube.lo.shape[1] > S:
+            predicted = (tube.lo[0, S], tube.hi[0, S])
+        else:
+            one = ep.planner.rollout(x, bound, np.asarray(dec.action, float)[None, None])
+            predicted = (one.lo[0, S], one.hi[0, S])
+    out = plant.step(dec.action)
+    x_next = out.x
+    checked = predicted is not None and bool(np.all(np.isfinite(predicted[0])))
+    contained = (not checked) or bool(
+        np.all(predicted[0] - 1e-9 <= x_next) and np.all(x_next <= predicted[1] + 1e-9)
+    )
+    unsafe_hit = bool(np.any(intersects_any(out.path, out.path, info.unsafe)))
+    z_obs = np.full(len(system.gp_inputs), np.nan) if out.z_obs is None else out.z_obs
+    w_obs = np.full(system.p, np.nan) if out.w_obs is None else out.w_obs
+    if out.z_obs is not None:
+        gp.update(out.z_obs, out.w_obs)  # one observation per step (section V)
+    events = list(dec.events)
+    if checked and not contained:
+        events.append(f"containment violated at step {k}: state left the predicted box")
+    if unsafe_hit:
+        events.append(f"UNSAFE: the plant entered an unsafe box during step {k}")
+    plan_inputs = np.array([
+        (dec.action(x) if callable(dec.action) else dec.action) if i == 0 and p is SAFETY
+        else (ep.controller.safety(x) if p is SAFETY else np.asarray(p, float))
+        for i, p in enumerate(dec.plan)
+    ])
+    frame = plant.render() if getattr(plant, "rendering", False) else None
+    res = dec.result if dec.result is not None else (dec.tried[-1] if dec.tried else None)
+    nan_n = np.full(system.n, np.nan)
+    return StepRecord(
+        k=k,
+        t=k * info.h,
+        x=np.asarray(x, float),
+        u=np.asarray(plan_inputs[0], float),
+        mode=dec.mode,
+        plan_inputs=plan_inputs,
+        tube_lo=None if tube is None else tube.lo[0],
+        tube_hi=None if tube is None else tube.hi[0],
+        enc_lo=None if tube is None or tube.enc_lo is None else tube.enc_lo[0],
+        enc_hi=None if tube is None or tube.enc_hi is None else tube.enc_hi[0],
+        predicted_lo=nan_n if predicted is None else predicted[0],
+        predicted_hi=nan_n if predicted is None else predicted[1],
+        x_next=x_next,
+        contained=contained,
+        plant_path=out.path,
+        unsafe_hit=unsafe_hit,
+        gp_size=int(gp.n_obs_),
+        solve_time_s=dec.solve_s,
+        step_time_s=time.perf_counter() - t_step,
+        solver_status="committed" if res is None else res.status,
+        cost=float("nan") if res is None else res.cost,
+        feasible=dec.mode != "fallback",
+        observation_z=z_obs,
+        observation_w=w_obs,
+        events=tuple(events),
+        frame=frame,
+        containment_checked=checked,
+    )
+
+
+def _summary(ep: Episode, records: list[StepRecord], *, reached: bool, interrupted: bool) -> dict:
+    solve = [r.solve_time_s for r in records if r.solver_status != "committed"]
+    modes = {m: sum(r.mode == m for r in records) for m in ("goal", "explore", "fallback")}
+    first_goal = next((r.k for r in records if r.mode == "goal"), None)
+    return {
+        "scenario": ep.info.scenario,
+        "plant": ep.info.plant,
+        "system": ep.info.system,
+        "reached_goal": bool(reached),
+        "steps": len(records),
+        "unsafe_entries": sum(r.unsafe_hit for r in records),
+        "modes": modes,
+        "first_goal_step": first_goal,
+        "containment": {
+            "checked": sum(r.containment_checked for r in records),
+            "violations": sum(r.containment_checked and not r.contained for r in records),
+        },
+        "solve_time_s": {
+            "median": _percentile(solve, 50),
+            "p95": _percentile(solve, 95),
+            "max": float(max(solve)) if solve else float("nan"),
+        },
+        "gp_size": int(ep.gp.n_obs_),
+        "final_state": [float(v) for v in (records[-1].x_next if records else ep.info.x0)],
+        "interrupted": bool(interrupted),
+    }

@@ -1,0 +1,377 @@
+"""The embedding-system MPC of eq. (12), solved by a cross-entropy search whose every
+candidate is evaluated by the sound rollout of :func:`safemm.reach.reach_tube`.
+
+The search samples ``N`` input sequences in ``U``, rolls all of them out at once, scores
+them by the cost (eq. (21) for the goal, eq. (22) or the altitude cost for exploring) when
+they are *certified feasible* — final box inside the target, every sub-step enclosure
+disjoint from every unsafe box (Observation 1, eq. (20)) — and by a constraint-violation
+measure otherwise, and refits a Gaussian over the elite sequences. Because the score is
+computed from the sound tube itself, the returned plan is feasible only when its own sound
+rollout certifies it: no solver status is trusted alone.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from safemm.box import Box, as_vector
+from safemm.reach import DisturbanceBound, Tube, reach_tube
+from safemm.systems import System
+from safemm.tables import TabulatedBound
+
+__all__ = ["CostSpec", "SearchConfig", "PlanResult", "Planner", "OBJECTIVES"]
+
+OBJECTIVES = ("goal", "info", "altitude")
+
+
+@dataclass(frozen=True)
+class CostSpec:
+    """Cost functions of the two problems."""
+
+    explore: str = "info"
+    """Explore cost: ``"info"`` (eq. (22)) or ``"altitude"`` (``-sum_d C_d,z``)."""
+    goal_dims: tuple[int, ...] | None = None
+    """State indices of the distance ``|C_d - C_goal|`` in eq. (21); None: all."""
+    explore_dims: tuple[int, ...] | None = None
+    """State indices of the distance in eq. (22); None: ``goal_dims``."""
+    alpha: float = 5.0
+    """``alpha`` of eq. (22) (1 / unit of the GP's standard deviation)."""
+    altitude_index: int = 2
+    """State index climbed by the altitude cost."""
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Cross-entropy search settings."""
+
+    candidates: int = 256
+    """Sequences sampled per iteration."""
+    iterations: int = 5
+    """Cross-entropy iterations."""
+    elite: int = 24
+    """Sequences kept to refit the sampling distribution."""
+    integrator: str = "certified"
+    """Rollout of :func:`safemm.reach.reach_tube`: ``"certified"`` or ``"rk4"``."""
+    smoothing: float = 0.3
+    """Weight of the previous distribution when refitting (0: none)."""
+    min_std: float = 0.02
+    """Floor of the sampling standard deviation, as a share of ``U``'s width."""
+    uniform_share: float = 0.1
+    """Share of each batch drawn uniformly from ``U`` (global exploration)."""
+    stop_after_feasible: int = 1
+    """Stop once a feasible plan has been found and this many further iterations ran."""
+    give_up_after: int = 2
+    """Iterations after which a search still far from feasible stops (budget)."""
+    give_up_violation: float = 0.5
+    """"Far from feasible": best violation above this (relative units of
+    :meth:`Planner.violation`). The problem is posed again at the next step."""
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """Outcome of one MPC solve (eq. (12))."""
+
+    mode: str
+    """``"goal"`` or ``"explore"``."""
+    inputs: np.ndarray
+    """Best sequence found, shape ``(D, m)``."""
+    tube: Tube
+    """Its sound rollout (``N = 1``)."""
+    feasible: bool
+    """Whether the sound rollout certifies the plan (target reached, no unsafe box met)."""
+    status: str
+    """``"certified"``, ``"infeasible"`` (best violation reported), or ``"uncertified"``."""
+    iterations: int
+    """Cross-entropy iterations run."""
+    cost: float
+    """Cost of the plan (``inf`` if infeasible)."""
+    violation: float
+    """Constraint violation of the plan (0 if feasible)."""
+    solve_s: float
+    """Wall time (s)."""
+    evaluated: int
+    """Number of sequences rolled out."""
+
+
+@dataclass
+class Planner:
+    """Both MPC problems of Algorithm 1 for one scenario, built once and stepped.
+
+    Parameters
+    ----------
+    system : System
+    h : float
+        Control step (s).
+    horizon : int
+        Number of actions ``D``.
+    substeps : int
+        Sub-intervals per step.
+    goal, safe : Box
+        Goal box and the explore problem's terminal box (the safe box, or a subset of it
+        from which the safety controller is known to work).
+    unsafe : tuple of Box
+        Unsafe boxes, full state dimension (free components infinite).
+    input_box : Box
+        ``U`` (within the system's own input box).
+    cost : CostSpec
+    search : SearchConfig
+    residual : array_like, optional
+        Model-error bound passed to the rollout.
+    seed : int
+    """
+
+    system: System
+    h: float
+    horizon: int
+    substeps: int
+    goal: Box
+    safe: Box
+    unsafe: tuple[Box, ...]
+    input_box: Box
+    cost: CostSpec = field(default_factory=CostSpec)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    residual: np.ndarray | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        n = self.system.n
+        for name in ("goal", "safe"):
+            b = getattr(self, name)
+            if b.dim != n:
+                raise ValueError(f"{name} box has {b.dim} components, the system has {n}")
+        for i, b in enumerate(self.unsafe):
+            if b.dim != n:
+                raise ValueError(f"unsafe box {i} has {b.dim} components, the system has {n}")
+        if self.input_box.dim != self.system.m:
+            raise ValueError(
+                f"input box has {self.input_box.dim} components, the system has {self.system.m}"
+            )
+        if self.cost.explore not in ("info", "altitude"):
+            raise ValueError(f"unknown explore cost {self.cost.explore!r}; use 'info' or 'altitude'")
+        if self.residual is not None:
+            self.residual = as_vector(self.residual, "residual", n)
+        self._rng = np.random.default_rng(self.seed)
+        self._ulo = self.input_box.lo
+        self._uhi = self.input_box.hi
+        self._uw = self._uhi - self._ulo
+        self._ugo = np.stack([b.lo for b in self.unsafe]) if self.unsafe else np.zeros((0, n))
+        self._ugh = np.stack([b.hi for b in self.unsafe]) if self.unsafe else np.zeros((0, n))
+        self._goal_dims = _dims(self.cost.goal_dims, n)
+        self._explore_dims = _dims(self.cost.explore_dims or self.cost.goal_dims, n)
+        self._cgoal = self.goal.center
+
+    # -- evaluation ---------------------------------------------------------------------
+    def rollout(self, x, bound: DisturbanceBound, inputs) -> Tube:
+        """Sound rollout of ``inputs`` (``(N, D, m)``) from the measured state ``x``."""
+        return reach_tube(
+            self.system,
+            bound,
+            Box.point(x),
+            inputs,
+            self.h,
+            self.substeps,
+            self.search.integrator,
+            residual=self.residual,
+        )
+
+    def violation(self, tube: Tube, target: Box) -> np.ndarray:
+        """Constraint violation of each sequence, 0 when certified feasible, shape (N,).
+
+        Sums how far the final box pokes out of ``target`` (relative to the target's
+        width, free components ignored) and, over the path boxes, the depth of the worst
+        overlap with an unsafe box (relative to that box's width).
+        """
+        lo_d, hi_d = tube.lo[:, -1], tube.hi[:, -1]
+        tw = np.where(np.isfinite(target.width), target.width, 1.0)
+        tw = np.where(tw > 0, tw, 1.0)
+        out = np.maximum(target.lo - lo_d, 0.0) + np.maximum(hi_d - target.hi, 0.0)
+        out = np.where(np.isfinite(target.width), out / tw, 0.0)
+        v = np.nan_to_num(np.sum(out, axis=-1), nan=1e6, posinf=1e6)
+        plo, phi = tube.path_boxes()
+        if len(self.unsafe):
+            # depth of overlap per dimension, negative when apart: (N, K, U, n)
+            dep = np.minimum(phi[:, :, None] - self._ugo, self._ugh - plo[:, :, None])
+            uw = self._ugh - self._ugo
+            scale = np.where(np.isfinite(uw) & (uw > 0), uw, 1.0)
+            rel = np.where(np.isfinite(uw), dep / scale, np.inf)
+            depth = np.min(rel, axis=-1)  # (N, K, U): > = 0 iff the boxes meet
+            hit = np.maximum(depth, 0.0) + (depth >= 0) * 1e-3
+            v = v + np.nan_to_num(np.sum(np.max(hit, axis=-1), axis=-1), nan=1e6, posinf=1e6)
+        v = np.where(tube.certified | (tube.method != "certified"), v, 1e6 + v)
+        return v
+
+    def objective(self, tube: Tube, mode: str, sd_fn: Callable | None) -> np.ndarray:
+        """Cost of each sequence, shape (N,): eq. (21) for ``"goal"``, else the explore cost."""
+        lo, hi = tube.step_lo, tube.step_hi
+        c = 0.5 * (lo + hi)
+        if mode == "goal":
+            dist = np.linalg.norm(c[..., self._goal_dims] - self._cgoal[self._goal_dims], axis=-1)
+            return np.sum(dist, axis=-1)  # eq. (21)
+        if self.cost.explore == "altitude":
+            return -np.sum(c[..., self.cost.altitude_index], axis=-1)
+        if sd_fn is None:
+            raise ValueError("the 'info' explore cost (eq. (22)) needs the GP's sd_fn")
+        z = c[..., list(self.system.gp_inputs)]
+        s = np.max(np.atleast_1d(sd_fn(z)).reshape(z.shape[:-1] + (-1,)), axis=-1)
+        dist = np.linalg.norm(c[..., self._explore_dims] - self._cgoal[self._explore_dims], axis=-1)
+        a = self.cost.alpha
+        return -np.sum(a * s - dist * np.exp(-a * s), axis=-1)  # eq. (22)
+
+    def evaluate(self, x, bound, batch, mode: str, sd_fn=None):
+        """Roll out ``batch`` (``(N, D, m)``) and score it against ``mode``'s target.
+
+        Returns ``(tube, violation, cost)``; ``cost`` is ``inf`` where infeasible. Uses
+        the compiled scoring twin when the rollout ran compiled.
+        """
+        target = self.goal if mode == "goal" else self.safe
+        tube = self.rollout(x, bound, batch)
+        compiled = (
+            tube.method == "certified" and hasattr(self.system, "kernel")
+            and isinstance(bound, TabulatedBound)
+        )
+        if compiled:
+            from safemm import _kernels
+
+            plo, phi = tube.path_boxes()
+            viol = np.empty(len(batch))
+            cost = np.empty(len(batch))
+            code = 0 if mode == "goal" else 1
+            _kernels._score(
+                tube.lo, tube.hi, plo, phi, tube.certified, target.lo, target.hi,
+                target.width, self._ugo, self._ugh, self._ugh - self._ugo, self._cgoal,
+                self._goal_dims.astype(np.int64), self.substeps, code,
+                int(self.cost.altitude_index), viol, cost,
+            )
+            feas = viol <= 0.0
+            if mode == "explore" and self.cost.explore == "info":
+                cost = np.full(len(batch), np.inf)
+                if feas.any():
+                    cost[feas] = self.objective(tube.select(feas), mode, sd_fn)
+            cost = np.where(feas, cost, np.inf)
+            return tube, viol, cost
+        viol = self.violation(tube, target)
+        feas = viol <= 0.0
+        cost = np.full(len(batch), np.inf)
+        if feas.any():
+            cost[feas] = self.objective(tube.select(feas), mode, sd_fn)
+        return tube, viol, cost
+
+    # -- search -------------------------------------------------------------------------
+    def solve(
+        self,
+        x,
+        bound: DisturbanceBound,
+        mode: str,
+        *,
+        sd_fn: Callable | None = None,
+        warm: np.ndarray | None = None,
+        seeds: list[np.ndarray] | None = None,
+    ) -> PlanResult:
+        """Solve eq. (12) with ``obj = mode`` from the measured state ``x``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n,)
+        bound : DisturbanceBound
+            Current bounds of the unknown function (the GP).
+        mode : {"goal", "explore"}
+        sd_fn : callable, optional
+            ``z (..., q) -> sd (..., p)`` for the information cost of eq. (22).
+        warm : ndarray, shape (D, m), optional
+            Previous plan, used as the centre of the first sampling distribution.
+        seeds : list of ndarray (D, m), optional
+            Extra sequences evaluated in the first batch (e.g. the safety actions).
+        """
+        if mode not in ("goal", "explore"):
+            raise ValueError(f"mode must be 'goal' or 'explore', got {mode!r}")
+        t0 = time.perf_counter()
+        x = as_vector(x, "state", self.system.n)
+        cfg = self.search
+        d, m = self.horizon, self.system.m
+        mean = self._clip(warm) if warm is not None else np.broadcast_to(
+            0.5 * (self._ulo + self._uhi), (d, m)
+        ).copy()
+        std = np.broadcast_to(0.35 * self._uw, (d, m)).copy()
+        best = (np.inf, np.inf, None, -1)  # (violation, cost, inputs, index)
+        best_tube = None
+        extra = [s for s in (seeds or []) if s is not None]
+        if warm is not None:
+            extra.append(mean.copy())
+        evaluated = 0
+        found_at = None
+        it = 0
+        for it in range(1, cfg.iterations + 1):
+            batch = self._sample(mean, std, cfg.candidates)
+            if extra:
+                e = np.stack([self._clip(s) for s in extra])
+                batch[: len(e)] = e
+                extra = []
+            if best[2] is not None:
+                batch[-1] = best[2]
+            tube, viol, cost = self.evaluate(x, bound, batch, mode, sd_fn)
+            evaluated += len(batch)
+            # Lexicographic score: feasible first (by cost), then by violation.
+            order = np.lexsort((cost, viol))
+            i = order[0]
+            if (viol[i], cost[i]) < best[:2]:
+                best = (viol[i], cost[i], batch[i].copy(), i)
+                best_tube = tube.select(i)
+            if best[0] <= 0 and found_at is None:
+                found_at = it
+            if found_at is not None and it - found_at >= cfg.stop_after_feasible:
+                break
+            if found_at is None and it >= cfg.give_up_after and best[0] > cfg.give_up_violation:
+                break
+            elite = batch[order[: cfg.elite]]
+            new_mean = elite.mean(axis=0)
+            new_std = elite.std(axis=0)
+            mean = cfg.smoothing * mean + (1 - cfg.smoothing) * new_mean
+            std = np.maximum(
+                cfg.smoothing * std + (1 - cfg.smoothing) * new_std, cfg.min_std * self._uw
+            )
+        feasible = bool(best[0] <= 0.0)
+        status = "certified" if feasible else (
+            "uncertified" if best_tube is not None and not best_tube.certified[0] else "infeasible"
+        )
+        return PlanResult(
+            mode=mode,
+            inputs=best[2],
+            tube=best_tube,
+            feasible=feasible,
+            status=status,
+            iterations=it,
+            cost=float(best[1]) if feasible else float("inf"),
+            violation=float(best[0]),
+            solve_s=time.perf_counter() - t0,
+            evaluated=evaluated,
+        )
+
+    def _clip(self, seq) -> np.ndarray:
+        s = np.asarray(seq, dtype=float)
+        if s.shape != (self.horizon, self.system.m):
+            raise ValueError(
+                f"a plan must have shape ({self.horizon}, {self.system.m}), got {s.shape}"
+            )
+        return np.clip(s, self._ulo, self._uhi)
+
+    def _sample(self, mean, std, n) -> np.ndarray:
+        d, m = mean.shape
+        z = self._rng.standard_normal((n, d, m))
+        batch = np.clip(mean + std * z, self._ulo, self._uhi)
+        k = int(round(self.search.uniform_share * n))
+        if k:
+            batch[-k - 1 : -1] = self._rng.uniform(self._ulo, self._uhi, size=(k, d, m))
+        return batch
+
+
+def _dims(dims, n) -> np.ndarray:
+    if dims is None:
+        return np.arange(n)
+    idx = np.asarray(dims, dtype=int)
+    if idx.size == 0 or np.any((idx < 0) | (idx >= n)):
+        raise ValueError(f"state indices {list(dims)} out of range for n = {n}")
+    return idx
