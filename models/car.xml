@@ -41,8 +41,10 @@
       <joint name="Y" type="slide" axis="0 1 0"/>
       <joint name="heave" type="slide" axis="0 0 1"/>
       <joint name="psi" type="hinge" axis="0 0 1"/>
-      <!-- 1200 kg body of 6.5 m x 1.8 m; only the mass and the yaw inertia act -->
-      <inertial pos="0 0 0.6" mass="1200" diaginertia="600 4500 4500"/>
+      <!-- 1200 kg body of 6.5 m x 1.8 m; only the mass and the yaw inertia act. Its CoM
+           sits 22/1200 m ahead of the reference point so that the whole car's CoM (with
+           2 x 25 kg front and 2 x 20 kg rear wheel assemblies) is the reference point. -->
+      <inertial pos="0.0183333 0 0.6" mass="1200" diaginertia="600 4500 4500"/>
       <geom name="body" class="visual" type="box" pos="-0.55 0 0.85" size="3.25 0.9 0.35"
         rgba="0.15 0.35 0.75 1"/>
       <geom name="cabin" class="visual" type="box" pos="-0.8 0 1.45" size="1.3 0.8 0.3"

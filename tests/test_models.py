@@ -84,7 +84,10 @@ def test_car_geometry_matches_the_paper():
     assert pos["wheel_rl"][0] == pytest.approx(-3.3) and pos["wheel_rr"][0] == pytest.approx(-3.3)
     assert pos["steer_fl"][0] == pytest.approx(2.2) and pos["steer_fr"][0] == pytest.approx(2.2)
     chassis = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "chassis")
-    np.testing.assert_allclose(model.body_ipos[chassis][:2], 0.0)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    # the whole car's centre of mass is the bicycle's reference point (the chassis origin)
+    np.testing.assert_allclose(data.subtree_com[chassis][:2], data.xpos[chassis][:2], atol=1e-6)
 
 
 def test_missing_file_names_the_path(tmp_path):

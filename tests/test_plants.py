@@ -268,6 +268,20 @@ def test_lower_friction_patch_lowers_the_acceleration(car):
         car.model.geom_friction[ids] = saved
 
 
+def test_patch_lookup_is_the_geom_the_tyres_touch(car):
+    car.reset([1.3, 0.4, 0.9, 0.0])
+    tyres = {mujoco.mj_name2id(car.model, mujoco.mjtObj.mjOBJ_GEOM, f"tyre_{w}") for w in
+             ("fl", "fr", "rl", "rr")}
+    seen = 0
+    for i in range(car.data.ncon):
+        c = car.data.contact[i]
+        road = c.geom2 if c.geom1 in tyres else c.geom1
+        assert car.patch_at(c.pos[:2]) == road
+        assert c.friction[0] == pytest.approx(car.model.geom_friction[road, 0])
+        seen += 1
+    assert seen >= 4
+
+
 def test_car_state_conventions(car):
     car.reset([1.0, -2.0, 0.7, -1.5])
     np.testing.assert_allclose(car.state, [1.0, -2.0, 0.7, -1.5], atol=1e-9)

@@ -4,8 +4,9 @@ The controller's model is the kinematic bicycle with ``v' = (1 - g(X, Y)) a`` (e
 For the plant to honour that the lost share is a function of position only, the drive is
 not a Coulomb-saturated wheel torque: it is a traction controller that, every physics step,
 
-1. reads the friction ``mu`` of the road patch under the reference point (the contact
-   geometry of the road, looked up in the scene's patch grid),
+1. reads the friction ``mu`` of the road patch under the reference point (the patch geom
+   found from the scene's ``ice_grid`` description, its friction read from the model, so
+   editing ``model.geom_friction`` changes the physics and the truth together),
 2. computes the car's effective mass ``M_eff = qdot' M qdot`` along the no-slip motion of
    the current steering angle (``qdot`` the joint velocities of unit speed ``v``: chassis
    translation along ``psi + beta``, yaw rate ``sin(beta) / l_r`` (eq. (13)), rolling wheels),
@@ -137,7 +138,6 @@ class CarPlant:
         self._spin = {w: joint_address(m, f"spin_{w}", scene) for w in WHEELS}
         self._steer_act = {w: actuator_id(m, f"steer_{w}", scene) for w in ("fl", "fr")}
         self._drive_act = {w: actuator_id(m, f"drive_{w}", scene) for w in WHEELS}
-        self._chassis = body_id(m, "chassis", scene)
         # wheel geometry from the model (chassis frame)
         self._wheel_xy = {}
         for w in WHEELS:
@@ -158,7 +158,6 @@ class CarPlant:
         self.speed_gain = float(speed_gain)
         if not (np.isfinite(self.speed_gain) and self.speed_gain >= 0):
             raise ValueError(f"speed_gain must be >= 0 (1/s), got {speed_gain!r}")
-        self.rest_heave = 0.0
         self.rest_heave = self._settle()
         self.state = np.zeros(self.system.n)
         self.reset(np.zeros(self.system.n))
