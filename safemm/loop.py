@@ -152,24 +152,44 @@ def _table_cells(domain: Box, cells) -> tuple[int, ...]:
     return (2000,) if domain.dim == 1 else (120, 120)
 
 
-def build_episode(scn, *, plant=None, render: bool = False) -> Episode:
+def make_truth(name: str, seed: int | None = None):
+    """The ground truth named by a scenario (None for ``"scene"``: the MJCF embodies it)."""
+    from safemm.plants import RandomWind, ReferenceWind, reference_ice
+
+    if name == "reference_ice":
+        return reference_ice()
+    if name == "reference_wind":
+        return ReferenceWind()
+    if name == "random_wind":
+        return RandomWind(seed)
+    if name == "scene":
+        return None
+    raise ValueError(f"unknown truth {name!r}")
+
+
+def make_scenario_plant(scn, system):
+    """The plant of a scenario (its kind, truth, scene and physics step)."""
+    from safemm.plants import make_plant
+
+    kw = {"system": system} if scn.plant == "ode" else {}
+    return make_plant(
+        scn.plant,
+        system.name,
+        h=scn.h,
+        truth=make_truth(scn.truth, scn.truth_seed),
+        scene=scn.scene,
+        physics_dt=scn.physics_dt,
+        **kw,
+    )
+
+
+def build_episode(scn, *, plant=None) -> Episode:
     """Build the system, plant, learner, planner and controller of a scenario."""
     from safemm.gp import GPLearner
-    from safemm.plants import make_plant
 
     system = scn.system_obj()
     if plant is None:
-        plant = make_plant(
-            scn.plant,
-            system.name,
-            h=scn.h,
-            truth=scn.truth,
-            truth_seed=scn.truth_seed,
-            scene=scn.scene,
-            physics_dt=scn.physics_dt,
-            system=system,
-            render=render,
-        )
+        plant = make_scenario_plant(scn, system)
     g = scn.gp
     gp = GPLearner(
         sigma_f=g.sigma_f,
@@ -231,10 +251,19 @@ def build_episode(scn, *, plant=None, render: bool = False) -> Episode:
         plane=plane,
         extra_planes=extra,
         config=scenario_to_dict(scn),
-        mjcf_path=getattr(plant, "scene_path", None),
+        mjcf_path=_scene_path(plant),
     )
     return Episode(scn, system, plant, gp, planner, controller, info, domain,
                    _table_cells(domain, g.cells))
+
+
+def _scene_path(plant) -> str | None:
+    scene = getattr(plant, "scene", None)
+    if scene is None:
+        return None
+    from safemm.plants.paths import model_path
+
+    return str(model_path(scene))
 
 
 def _bound_for(ep: Episode):
@@ -282,17 +311,33 @@ class _Progress:
 def run_scenario(
     scn,
     *,
-    loggers: Iterable = (),
+    loggers: Iterable | Callable[[RunInfo], Iterable] = (),
     steps: int | None = None,
     plant=None,
-    render: bool = False,
+    frames: bool = False,
     progress: bool = True,
     on_step: Callable[[StepRecord], None] | None = None,
 ) -> dict:
     """Run Algorithm 1 on a scenario until the goal box is reached or the step limit.
 
-    Every step is passed to each logger (``RunLogger``) and to ``on_step``. On Ctrl-C or
-    an exception the loggers are still closed with the summary so far
+    Parameters
+    ----------
+    scn : Scenario
+    loggers : iterable of RunLogger, or callable ``RunInfo -> iterable``
+        Sinks of every step (a callable is given the run's description first, e.g. to
+        build a blueprint).
+    steps : int, optional
+        Step limit (default: the scenario's ``max_steps``).
+    plant : Plant, optional
+        Overrides the scenario's plant.
+    frames : bool
+        Render a camera frame after every step (MuJoCo plants).
+    progress : bool
+        Show a progress bar on a terminal.
+    on_step : callable, optional
+        Called with every :class:`StepRecord`.
+
+    On Ctrl-C or an exception the loggers are still closed with the summary so far
     (``summary["interrupted"] = True``), then the exception propagates.
 
     Returns
@@ -300,8 +345,8 @@ def run_scenario(
     dict
         The run's summary (see the README's ``--summary-json``).
     """
-    loggers = list(loggers)
-    ep = build_episode(scn, plant=plant, render=render)
+    ep = build_episode(scn, plant=plant)
+    loggers = list(loggers(ep.info) if callable(loggers) else loggers)
     limit = scn.max_steps if steps is None else int(steps)
     if limit < 1:
         raise ValueError(f"the step limit must be positive, got {limit}")
@@ -320,7 +365,7 @@ def run_scenario(
             t_step = time.perf_counter()
             sd_fn = lambda z: gp.predict(z)[1]  # noqa: E731  (eq. (22)'s sigma)
             dec = ctl.step(x, bound, sd_fn)
-            rec = _execute(ep, k, x, dec, bound, t_step)
+            rec = _execute(ep, k, x, dec, bound, t_step, frames)
             records.append(rec)
             x = rec.x_next
             reached = bool(ep.info.goal.contains(x))
@@ -351,7 +396,7 @@ def run_scenario(
 def _plan_tube(ep: Episode, x, dec: Decision, bound) -> Tube | None:
     """The sound tube of the plan in force (for the record): the solve's own tube, or,
     for a shifted plan, the rollout of its leading concrete actions."""
-    if dec.result is not None and dec.mode != "goal" or (dec.result is not None):
+    if dec.result is not None:
         return dec.result.tube
     seq = []
     for p in dec.plan:
@@ -365,7 +410,7 @@ def _plan_tube(ep: Episode, x, dec: Decision, bound) -> Tube | None:
     return ep.planner.rollout(x, bound, np.array(seq)[None])
 
 
-def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> StepRecord:
+def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float, frames: bool):
     system, plant, gp, info = ep.system, ep.plant, ep.gp, ep.info
     tube = _plan_tube(ep, x, dec, bound)
     S = info.substeps
@@ -397,7 +442,7 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> Ste
         else (ep.controller.safety(x) if p is SAFETY else np.asarray(p, float))
         for i, p in enumerate(dec.plan)
     ])
-    frame = plant.render() if getattr(plant, "rendering", False) else None
+    frame = plant.render() if frames else None
     res = dec.result if dec.result is not None else (dec.tried[-1] if dec.tried else None)
     nan_n = np.full(system.n, np.nan)
     return StepRecord(
