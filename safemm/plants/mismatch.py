@@ -2,7 +2,7 @@
 
 Command::
 
-    python -m safemm.plants.mismatch --manoeuvres 40 --seed 0
+    python -m safemm.plants.mismatch --manoeuvres 60 --seed 0 [--physics-dt 0.002]
 
 Each manoeuvre starts the car at a random state (speed within +-5 m/s) and applies four
 random controls from the input box (2 s), with the acceleration chosen so the bicycle's
@@ -172,9 +172,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="MuJoCo car vs kinematic bicycle mismatch")
     parser.add_argument("--manoeuvres", type=int, default=40)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--physics-dt", type=float, default=None, help="s; scene default 1 ms")
     args = parser.parse_args(argv)
     rng = np.random.default_rng(args.seed)
-    plant = CarPlant()
+    plant = CarPlant(physics_dt=args.physics_dt)
     records = []
     for _ in range(args.manoeuvres):
         x0, us = random_manoeuvre(rng, plant)
