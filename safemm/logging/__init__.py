@@ -34,8 +34,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from safemm.logging.blueprint import default_blueprint
+from safemm.logging.foxglove_layout import foxglove_layout
 from safemm.logging.mcap_log import McapLogger
-from safemm.logging.replay import replay
+from safemm.logging.replay import read_run, replay
 from safemm.logging.rerun_log import RerunLogger
 from safemm.records import GPSnapshot, RunInfo, RunLogger, StepRecord
 
@@ -45,6 +46,8 @@ __all__ = [
     "MultiLogger",
     "default_blueprint",
     "replay",
+    "read_run",
+    "foxglove_layout",
     "add_logging_args",
     "start_rerun",
     "default_rrd_path",

@@ -369,12 +369,14 @@ class McapLogger:
         entity = fm.SceneEntity(timestamp=stamp, frame_id="world", id=f"path/{record.k}", lines=[line])
         self._ch_path.log(fm.SceneUpdate(entities=[entity]), log_time=ns)
         self._tf(t, np.asarray(record.x, float))
+        change = f"mode {self._mode} -> {record.mode}"
         if record.mode != self._mode:
             level = fm.LogLevel.Warning if record.mode == "fallback" else fm.LogLevel.Info
-            self._log(t, level, f"k={record.k}: mode {self._mode} -> {record.mode}")
+            self._log(t, level, f"k={record.k}: {change}")
             self._mode = record.mode
         for ev in record.events:
-            self._log(t, fm.LogLevel.Info, f"k={record.k}: {ev}")
+            if ev != change:  # the loop may report the mode change as an event too
+                self._log(t, fm.LogLevel.Info, f"k={record.k}: {ev}")
         if not record.contained:
             self._log(t, fm.LogLevel.Warning, f"k={record.k}: next state outside its predicted box")
         if record.unsafe_hit:

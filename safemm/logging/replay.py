@@ -185,7 +185,7 @@ def _summary(run: RecordedRun) -> dict:
     return out
 
 
-def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream) -> dict:
+def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream, *, disconnect: bool = True) -> dict:
     """Re-log a recorded MCAP run through :class:`RerunLogger` into ``recording``.
 
     Sends :func:`default_blueprint` of the run (with its first GP snapshot), then the same entities as a live run.
@@ -196,6 +196,9 @@ def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream) -
         An MCAP written by :class:`~safemm.logging.McapLogger`, possibly without footer.
     recording : rerun.RecordingStream
         Destination (the caller sets its sink).
+    disconnect : bool
+        Disconnect the recording at the end, which finalises an ``.rrd`` file; pass
+        ``False`` when serving a viewer that must outlive the replay.
 
     Returns
     -------
@@ -215,7 +218,7 @@ def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream) -
             stacklevel=2,
         )
     recording.send_blueprint(default_blueprint(run.info, run.gp0))
-    logger = RerunLogger(recording)
+    logger = RerunLogger(recording, disconnect_on_end=disconnect)
     summary = _summary(run)
     logger.begin(run.info, run.gp0)
     for rec, gp in run.steps:

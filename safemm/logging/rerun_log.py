@@ -222,12 +222,14 @@ class RerunLogger:
         for name, v in tele.items():
             if np.isfinite(v):
                 rec.log(f"series/telemetry/{name}", rr.Scalars(float(v)))
+        change = f"mode {self._mode} -> {record.mode}"
         if record.mode != self._mode:
             level = rr.TextLogLevel.WARN if record.mode == "fallback" else rr.TextLogLevel.INFO
-            rec.log("log/mode", rr.TextLog(f"k={record.k}: mode {self._mode} -> {record.mode}", level=level))
+            rec.log("log/mode", rr.TextLog(f"k={record.k}: {change}", level=level))
             self._mode = record.mode
         for ev in record.events:
-            rec.log("log/events", rr.TextLog(f"k={record.k}: {ev}", level=rr.TextLogLevel.INFO))
+            if ev != change:  # the loop may report the mode change as an event too
+                rec.log("log/events", rr.TextLog(f"k={record.k}: {ev}", level=rr.TextLogLevel.INFO))
         if not record.contained:
             rec.log("log/events", rr.TextLog(f"k={record.k}: next state outside its predicted box", level=rr.TextLogLevel.WARN))
         if record.unsafe_hit:
