@@ -9,6 +9,7 @@ import pytest
 from safemm.plants import (
     CarPlant,
     OdePlant,
+    Plant,
     QuadrotorPlant,
     RandomWind,
     ReferenceWind,
@@ -136,8 +137,8 @@ def test_bad_controls_raise(kind, name, car, quad):
     plant.reset(np.zeros(plant.system.n))
     m = plant.system.m
     first = plant.system.input_names[0]
-    with pytest.raises(ValueError, match="NaN"):
-        plant.step([np.nan] * m)
+    with pytest.raises(ValueError, match=f"NaN: {plant.system.input_names[1]}=nan"):
+        plant.step([0.0, np.nan])
     with pytest.raises(ValueError, match=first):
         plant.step([plant.system.input_box.hi[0] * 1.01] + [0.0] * (m - 1))
     with pytest.raises(ValueError, match=plant.system.input_names[1]):
@@ -146,6 +147,11 @@ def test_bad_controls_raise(kind, name, car, quad):
         plant.step([0.0] * (m + 1))
     with pytest.raises(ValueError, match="x0"):
         plant.reset([np.nan] * plant.system.n)
+
+
+def test_plants_satisfy_the_protocol(car, quad):
+    for plant in (car, quad, make_plant("ode", "quadrotor", h=0.2)):
+        assert isinstance(plant, Plant)
 
 
 def test_h_must_be_whole_number_of_physics_steps():

@@ -74,7 +74,17 @@ def check_input(system: System, u) -> np.ndarray:
         If ``u`` has the wrong size, holds NaN or infinity, or leaves the input box; the
         message names the input components and values.
     """
-    u = as_vector(u, "control u", system.m)
+    raw = np.array(u, dtype=float).reshape(-1) if np.ndim(u) <= 1 else None
+    if raw is None or raw.shape[0] != system.m:
+        raise ValueError(
+            f"control u must be a vector of {system.m} components {system.input_names}, "
+            f"got {u!r}"
+        )
+    nan = np.flatnonzero(np.isnan(raw))
+    if nan.size:
+        parts = ", ".join(f"{system.input_names[i]}=nan" for i in nan)
+        raise ValueError(f"control of {system.name} has NaN: {parts}")
+    u = as_vector(raw, "control u", system.m)
     box = system.input_box
     bad = np.flatnonzero(~np.isfinite(u) | (u < box.lo) | (u > box.hi))
     if bad.size:

@@ -79,7 +79,10 @@ class CarPlant:
 
     The observation after a step is ``g = 1 - v' / a`` with ``v'`` the acceleration over
     the last ``obs_window`` seconds of the step (see :mod:`safemm.plants.mismatch` for the
-    choice), at ``z = (X, Y)`` of the step end; none when ``|a| < 1e-3 a_max``.
+    choice), at ``z = (X, Y)`` of the step end. There is none when ``|a| < 1e-3 a_max``,
+    when a tyre slides sideways faster than ``slip_tol`` or when the drive is still
+    recovering speed (correction above ``track_tol |a|``) in the window: a sliding car's
+    acceleration is not the lost share.
 
     Parameters
     ----------
