@@ -5,7 +5,7 @@
 The records are made before timing (tests/_fake_run.py); each configuration logs the same
 run ``--repeats`` times into fresh files. Prints the median wall time per step (ms), the
 ratio to the baseline measured in the same run (MCAP without frames), and the file sizes
-per step (kB). Frames are ``--frame-size`` RGB images (default 480x640, smooth with noise,
+per step (kB). Frames are ``--frame-size`` RGB images (default 360x480, smooth with noise,
 roughly what a MuJoCo offscreen camera gives).
 """
 
@@ -59,7 +59,7 @@ def main() -> None:
     ap.add_argument("--system", default="car", choices=["car", "quadrotor"])
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--frame-size", default="480x640", help="HxW of the camera frames")
+    ap.add_argument("--frame-size", default="360x480", help="HxW of the camera frames (the MuJoCo plants render 360x480)")
     args = ap.parse_args()
     fh, fw = (int(v) for v in args.frame_size.split("x"))
     rng = np.random.default_rng(0)

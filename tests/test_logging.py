@@ -115,6 +115,34 @@ def test_boxes_are_drawn_with_up_up():
     assert np.allclose(mins, [[-5.0, -2.0]]) and np.allclose(sizes, [[10.0, 1.0]])
 
 
+def test_boxes_keep_finite_corners_beyond_the_extent():
+    ext = Box([-5, -5], [5, 5])
+    mins, sizes = _boxes(np.array([[-8.0, 1.0]]), np.array([[np.inf, 7.0]]), [0, 1], ext)
+    assert np.allclose(mins, [[-8.0, -7.0]]) and np.allclose(sizes, [[13.0, 6.0]])
+
+
+def test_diverged_tube_is_logged_in_strict_mode(tmp_path):
+    rec = rr.RecordingStream("test-inf")
+    rrd = tmp_path / "inf.rrd"
+    rec.save(str(rrd))
+    info, gp0, it = fake_run("car", 2)
+    lg = RerunLogger(rec)
+    lg.begin(info, gp0)
+    r, g = next(it)
+    lo, hi = r.tube_lo.copy(), r.tube_hi.copy()
+    lo[-3:], hi[-3:] = -np.inf, np.inf  # the sound rollout blew up at the end of the plan
+    lg.log_step(r.__class__(**{**r.__dict__, "tube_lo": lo, "tube_hi": hi}), g)
+    lg.end({})
+    assert rrd_entities(rrd)["scene/tube"]["rows"] == 1
+    buf = io.BytesIO()
+    ml = McapLogger(buf)
+    ml.begin(info, gp0)
+    ml.log_step(r.__class__(**{**r.__dict__, "tube_lo": lo, "tube_hi": hi}), g)
+    ml.end({})
+    buf.seek(0)
+    assert _read_mcap(buf)[1][TOPICS["plan"]] == 1
+
+
 def test_colormap_is_monotone_in_brightness():
     rgb = colormap(np.linspace(0, 1, 50)).astype(float)
     lum = rgb @ [0.299, 0.587, 0.114]

@@ -20,8 +20,8 @@ topic              schema                     content
 =================  =========================  =============================================
 
 The 3-D scene shows the main plane ``RunInfo.plane`` as ``(x, y)`` with ``z = 0``; boxes
-are cubes 2 % of the plane's extent thick, infinite components clipped to the plane's
-extent for drawing. Metadata records: ``scenario`` (RunInfo.config as JSON), ``run``,
+are cubes 2 % of the plane's extent thick, infinite corners drawn at the border of the
+plane's extent. Metadata records: ``scenario`` (RunInfo.config as JSON), ``run``,
 ``versions`` (safemm, numpy, mujoco, rerun-sdk, mcap, foxglove-sdk) and, written by
 :meth:`McapLogger.end`, ``summary``. The MJCF scene and every file it includes are
 attachments. The writer flushes at least once a second, so a killed run loses at most the
@@ -45,7 +45,7 @@ from foxglove import channels as fch
 from foxglove import messages as fm
 
 from safemm.logging import codec
-from safemm.logging.rerun_log import MODE_COLORS, plane_extent
+from safemm.logging.rerun_log import MODE_COLORS, finite_for_drawing, plane_extent
 from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
 
 __all__ = ["McapLogger", "package_versions", "mjcf_files", "TOPICS"]
@@ -128,8 +128,8 @@ _IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 
 
 def _cubes(lo: np.ndarray, hi: np.ndarray, dims: list[int], ext, thick: float, z: float, color: fm.Color) -> list[fm.CubePrimitive]:
-    lo2 = np.clip(np.atleast_2d(lo)[:, dims], ext.lo, ext.hi)
-    hi2 = np.clip(np.atleast_2d(hi)[:, dims], ext.lo, ext.hi)
+    lo2 = finite_for_drawing(np.atleast_2d(lo)[:, dims].astype(float), ext)
+    hi2 = finite_for_drawing(np.atleast_2d(hi)[:, dims].astype(float), ext)
     c, s = (lo2 + hi2) / 2, hi2 - lo2
     return [
         fm.CubePrimitive(

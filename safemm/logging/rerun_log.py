@@ -35,7 +35,7 @@ import rerun as rr
 from safemm.box import Box
 from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
 
-__all__ = ["RerunLogger", "MODE_COLORS", "plane_path", "plane_extent", "colormap"]
+__all__ = ["RerunLogger", "MODE_COLORS", "plane_path", "plane_extent", "colormap", "finite_for_drawing"]
 
 MODE_COLORS = {"goal": (40, 170, 70), "explore": (50, 110, 230), "fallback": (245, 140, 20)}
 """RGB of each mode (goal green, explore blue, fallback orange)."""
@@ -88,6 +88,12 @@ def plane_extent(info: RunInfo, plane: tuple[int, int]) -> Box:
     return Box(lo, hi)
 
 
+def finite_for_drawing(a: np.ndarray, extent: Box) -> np.ndarray:
+    """``a`` (shape ``(..., 2)``) with its infinite entries moved to ``extent``'s border
+    (drawing only; finite entries are unchanged)."""
+    return np.where(np.isfinite(a), a, np.clip(a, extent.lo, extent.hi))
+
+
 def _flip(p: np.ndarray) -> np.ndarray:
     """Negate the second coordinate (rerun 2-D views are y-down)."""
     q = np.array(p, dtype=float, copy=True)
@@ -96,12 +102,16 @@ def _flip(p: np.ndarray) -> np.ndarray:
 
 
 def _boxes(lo: np.ndarray, hi: np.ndarray, dims: list[int], extent: Box | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``mins, sizes`` of boxes ``[lo, hi]`` (shape ``(B, n)``) on ``dims``, y flipped."""
+    """``mins, sizes`` of boxes ``[lo, hi]`` (shape ``(B, n)``) on ``dims``, y flipped.
+
+    Infinite corners (free components, diverged rollouts) are drawn at ``extent``'s
+    border; finite corners are kept as they are.
+    """
     lo2 = np.atleast_2d(lo)[:, dims].astype(float)
     hi2 = np.atleast_2d(hi)[:, dims].astype(float)
     if extent is not None:
-        lo2 = np.clip(lo2, extent.lo, extent.hi)
-        hi2 = np.clip(hi2, extent.lo, extent.hi)
+        lo2 = finite_for_drawing(lo2, extent)
+        hi2 = finite_for_drawing(hi2, extent)
     mins = np.stack([lo2[:, 0], -hi2[:, 1]], axis=1)
     return mins, hi2 - lo2
 
@@ -134,6 +144,7 @@ class RerunLogger:
         self.disconnect_on_end = bool(disconnect_on_end)
         self.info: RunInfo | None = None
         self._paths: dict[tuple[int, int], list[np.ndarray]] = {}
+        self._extents: dict[tuple[int, int], Box] = {}
         self._mode: str | None = None
         self._ended = False
 
@@ -164,6 +175,7 @@ class RerunLogger:
                 m, s = _boxes(np.array([b.lo for b in drawn]), np.array([b.hi for b in drawn]), dims, ext)
                 rec.log(f"{root}/unsafe", rr.Boxes2D(mins=m, sizes=s, colors=UNSAFE_COLOR, radii=rr.Radius.ui_points(2.5), draw_order=3.0), static=True)
             self._paths[plane] = [np.asarray(info.x0, float)[dims][None]]
+            self._extents[plane] = ext
         for group, names, units in (("state", info.state_names, info.state_units), ("input", info.input_names, info.input_units)):
             for name, unit in zip(names, units):
                 rec.log(f"series/{group}/{name}", rr.SeriesLines(names=f"{name} ({unit})"), static=True)
@@ -193,15 +205,15 @@ class RerunLogger:
         self._time(record.k, record.t)
         color = MODE_COLORS[record.mode]
         for plane in self._planes():
-            dims, root = list(plane), plane_path(info, plane)
-            m, s = _boxes(record.tube_lo, record.tube_hi, dims)
+            dims, root, ext = list(plane), plane_path(info, plane), self._extents[plane]
+            m, s = _boxes(record.tube_lo, record.tube_hi, dims, ext)
             rec.log(f"{root}/tube", rr.Boxes2D(mins=m, sizes=s, colors=_rgba(color, 255), radii=rr.Radius.ui_points(1.0), draw_order=12.0))
             if record.enc_lo is not None and record.enc_hi is not None:
-                m, s = _boxes(record.enc_lo, record.enc_hi, dims)
+                m, s = _boxes(record.enc_lo, record.enc_hi, dims, ext)
                 rec.log(f"{root}/enclosures", rr.Boxes2D(mins=m, sizes=s, colors=_rgba(color, 70), radii=rr.Radius.ui_points(0.75), draw_order=11.0))
             else:
                 rec.log(f"{root}/enclosures", rr.Clear(recursive=False))
-            m, s = _boxes(record.predicted_lo, record.predicted_hi, dims)
+            m, s = _boxes(record.predicted_lo, record.predicted_hi, dims, ext)
             rec.log(f"{root}/predicted", rr.Boxes2D(mins=m, sizes=s, colors=(0, 0, 0), radii=rr.Radius.ui_points(2.0), draw_order=13.0))
             seg = np.asarray(record.plant_path, float)[:, dims]
             self._paths[plane].append(seg)
