@@ -231,9 +231,10 @@ def main(argv: list[str] | None = None) -> int:
     info, gp0, steps = fake_run(args.system, args.steps, frames=args.frames)
     loggers = []
     if not args.no_rrd:
-        loggers.append(RerunLogger(start_rerun(args, f"safemm-{info.scenario}", default_blueprint(info, gp0))))
+        rec = start_rerun(args, f"safemm-{info.scenario}", default_blueprint(info, gp0))
+        loggers.append(RerunLogger(rec, frames=args.frames, disconnect_on_end=not args.serve))
     if not args.no_mcap:
-        loggers.append(McapLogger(args.mcap or default_mcap_path(info.scenario)))
+        loggers.append(McapLogger(args.mcap or default_mcap_path(info.scenario), frames=args.frames))
     logger = MultiLogger(loggers)
     records: list[StepRecord] = []
     interrupted = False

@@ -11,7 +11,8 @@ simulation scripts, not for library code::
     args = parser.parse_args()
     loggers = []
     if not args.no_rrd or args.serve or args.connect:
-        loggers.append(RerunLogger(start_rerun(args, "safemm-car", default_blueprint(info)), frames=args.frames))
+        rec = start_rerun(args, "safemm-car", default_blueprint(info, gp0))
+        loggers.append(RerunLogger(rec, frames=args.frames, disconnect_on_end=not args.serve))
     if not args.no_mcap:
         loggers.append(McapLogger(args.mcap or default_mcap_path("car"), frames=args.frames))
     logger = MultiLogger(loggers)
@@ -156,8 +157,9 @@ def start_rerun(args: argparse.Namespace, app_id: str, blueprint: rrb.BlueprintL
     Returns
     -------
     rerun.RecordingStream
-        With the path of the file (if any) in its attribute-free form: see
-        ``args.rrd``, which is filled in with the default path when it was ``None``.
+        The recording; ``args.rrd`` is set to the file written (the default path when
+        it was ``None``). With ``--serve``, give the logger ``disconnect_on_end=False``
+        (and :func:`replay` ``disconnect=False``) so that the viewer outlives the run.
     """
     if not isinstance(app_id, str) or not app_id:
         raise ValueError(f"app_id must be a non-empty string, got {app_id!r}")
