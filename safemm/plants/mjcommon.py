@@ -13,7 +13,14 @@ import numpy as np  # noqa: E402
 
 from safemm.plants.paths import model_path  # noqa: E402
 
-__all__ = ["load_model", "joint_address", "body_id", "warning_count", "FrameRenderer"]
+__all__ = [
+    "load_model",
+    "joint_address",
+    "body_id",
+    "actuator_id",
+    "warning_count",
+    "FrameRenderer",
+]
 
 
 def _mujoco():
