@@ -22,6 +22,11 @@ from numba import njit, prange
 CAR = 0
 QUAD = 1
 
+_LOG2 = np.zeros(1 << 16, dtype=np.int64)
+"""floor(log2(i)) for the sparse-table level of a block of i cells (i >= 1)."""
+for _i in range(2, _LOG2.shape[0]):
+    _LOG2[_i] = _LOG2[_i >> 1] + 1
+
 _TWO_PI = 2.0 * math.pi
 _HALF_PI = 0.5 * math.pi
 
@@ -32,7 +37,7 @@ def _has(lo, hi, phase):
     return phase + _TWO_PI * k <= hi
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _d_sin(a, ah):
     lo = min(a, ah)
     hi = max(a, ah)
@@ -45,7 +50,7 @@ def _d_sin(a, ah):
     return max(math.sin(lo), math.sin(hi))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _d_cos(a, ah):
     lo = min(a, ah)
     hi = max(a, ah)
@@ -58,7 +63,7 @@ def _d_cos(a, ah):
     return max(math.cos(lo), math.cos(hi))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _d_mul(b1, b2, c1, c2):
     p1 = b1 * b2
     p2 = c1 * b2
@@ -69,7 +74,7 @@ def _d_mul(b1, b2, c1, c2):
     return max(max(p1, p2), max(p3, p4))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _d(code, prm, x, u, w, xh, wh, out):
     if code == CAR:
         l_f, l_r = prm[0], prm[1]
@@ -93,7 +98,7 @@ def _d(code, prm, x, u, w, xh, wh, out):
         out[5] = u[1]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _bound2(origin, top, cell, cells, tmin, tmax, flo, fhi, zlo, zhi, wlo, whi, a, b, kk):
     """Cell-table query of :class:`safemm.tables.TabulatedBound` (2-D layout; a 1-D table
     is passed with a dummy second axis of one cell)."""
@@ -111,9 +116,7 @@ def _bound2(origin, top, cell, cells, tmin, tmax, flo, fhi, zlo, zhi, wlo, whi, 
         x1 = min(max(x1, 0), cells[i] - 1)
         if x1 < x0:
             x1 = x0
-        k = 0
-        while (2 << k) <= x1 - x0 + 1:
-            k += 1
+        k = _LOG2[x1 - x0 + 1]
         a[i] = x0
         b[i] = x1 - (1 << k) + 1
         kk[i] = k
@@ -129,7 +132,7 @@ def _bound2(origin, top, cell, cells, tmin, tmax, flo, fhi, zlo, zhi, wlo, whi, 
         )
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _emb(code, prm, gpi, tab1, tab2, lo, hi, u, res, slo, shi, zlo, zhi, wlo, whi, ib):
     origin, top, cell, cells, flo, fhi = tab1
     tmin1, tmax1 = tab2

@@ -84,11 +84,11 @@ def _loggers(args, scn):
         start_rerun,
     )
 
-    def factory(info):
+    def factory(info, gp0):
         out = []
         if not args.no_rrd or args.serve or args.connect:
-            rec = start_rerun(args, f"safemm-{scn.name}", default_blueprint(info))
-            out.append(RerunLogger(rec, frames=args.frames))
+            rec = start_rerun(args, f"safemm-{scn.name}", default_blueprint(info, gp0))
+            out.append(RerunLogger(rec, frames=args.frames, disconnect_on_end=not args.serve))
         if not args.no_mcap:
             out.append(McapLogger(args.mcap or default_mcap_path(scn.name), frames=args.frames))
         return out
@@ -147,7 +147,18 @@ def run_command(args: argparse.Namespace) -> int:
     if args.summary_json:
         Path(args.summary_json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
+    if args.serve and not interrupted:
+        _serve_until_interrupted()
     return 130 if interrupted else 0
+
+
+def _serve_until_interrupted() -> None:
+    print("serving the recording; press Ctrl-C to stop", file=sys.stderr)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
 
 
 def replay_command(args: argparse.Namespace) -> int:
@@ -166,15 +177,10 @@ def replay_command(args: argparse.Namespace) -> int:
     rec = start_rerun(sink, f"safemm-replay-{path.stem}", None)
     if not args.serve:
         print(f"writing {sink.rrd}")
-    summary = replay(path, rec)
+    summary = replay(path, rec, disconnect=not args.serve)
     rec.flush()
     if args.serve:
-        print("serving the replay; press Ctrl-C to stop", file=sys.stderr)
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
+        _serve_until_interrupted()
     if summary.get("truncated"):
         print(f"{path}: the file has no footer (writer killed); replayed as far as it goes",
               file=sys.stderr)

@@ -311,7 +311,7 @@ class _Progress:
 def run_scenario(
     scn,
     *,
-    loggers: Iterable | Callable[[RunInfo], Iterable] = (),
+    loggers: Iterable | Callable[[RunInfo, GPSnapshot], Iterable] = (),
     steps: int | None = None,
     plant=None,
     frames: bool = False,
@@ -323,9 +323,9 @@ def run_scenario(
     Parameters
     ----------
     scn : Scenario
-    loggers : iterable of RunLogger, or callable ``RunInfo -> iterable``
-        Sinks of every step (a callable is given the run's description first, e.g. to
-        build a blueprint).
+    loggers : iterable of RunLogger, or callable ``(RunInfo, GPSnapshot) -> iterable``
+        Sinks of every step (a callable is given the run's description and first GP
+        snapshot, e.g. to build a blueprint).
     steps : int, optional
         Step limit (default: the scenario's ``max_steps``).
     plant : Plant, optional
@@ -346,7 +346,9 @@ def run_scenario(
         The run's summary (see the README's ``--summary-json``).
     """
     ep = build_episode(scn, plant=plant)
-    loggers = list(loggers(ep.info) if callable(loggers) else loggers)
+    bound = _bound_for(ep)
+    snap0 = _snapshot(ep, None, None, bound)
+    loggers = list(loggers(ep.info, snap0) if callable(loggers) else loggers)
     limit = scn.max_steps if steps is None else int(steps)
     if limit < 1:
         raise ValueError(f"the step limit must be positive, got {limit}")
@@ -354,9 +356,8 @@ def run_scenario(
     x = ep.plant.reset(np.array(scn.x0, float))
     records: list[StepRecord] = []
     summary = _summary(ep, records, reached=False, interrupted=False)
-    bound = _bound_for(ep)
     for lg in loggers:
-        lg.begin(ep.info, _snapshot(ep, None, None, bound))
+        lg.begin(ep.info, snap0)
     bar = _Progress(limit, progress)
     try:
         reached = bool(ep.info.goal.contains(x))

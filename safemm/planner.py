@@ -69,6 +69,13 @@ class SearchConfig:
     give_up_violation: float = 0.5
     """"Far from feasible": best violation above this (relative units of
     :meth:`Planner.violation`). The problem is posed again at the next step."""
+    polish_violation: float = 0.3
+    """A search that ends infeasible but closer than this gets a second, larger round
+    (``polish_candidates`` per iteration, ``polish_iterations`` more iterations)."""
+    polish_candidates: int = 1024
+    """Sequences per iteration of the polishing round."""
+    polish_iterations: int = 4
+    """Iterations of the polishing round."""
 
 
 @dataclass(frozen=True)
@@ -302,37 +309,46 @@ class Planner:
         if warm is not None:
             extra.append(mean.copy())
         evaluated = 0
-        found_at = None
         it = 0
-        for it in range(1, cfg.iterations + 1):
-            batch = self._sample(mean, std, cfg.candidates)
-            if extra:
-                e = np.stack([self._clip(s) for s in extra])
-                batch[: len(e)] = e
-                extra = []
-            if best[2] is not None:
-                batch[-1] = best[2]
-            tube, viol, cost = self.evaluate(x, bound, batch, mode, sd_fn)
-            evaluated += len(batch)
-            # Lexicographic score: feasible first (by cost), then by violation.
-            order = np.lexsort((cost, viol))
-            i = order[0]
-            if (viol[i], cost[i]) < best[:2]:
-                best = (viol[i], cost[i], batch[i].copy(), i)
-                best_tube = tube.select(i)
-            if best[0] <= 0 and found_at is None:
-                found_at = it
-            if found_at is not None and it - found_at >= cfg.stop_after_feasible:
-                break
-            if found_at is None and it >= cfg.give_up_after and best[0] > cfg.give_up_violation:
-                break
-            elite = batch[order[: cfg.elite]]
-            new_mean = elite.mean(axis=0)
-            new_std = elite.std(axis=0)
-            mean = cfg.smoothing * mean + (1 - cfg.smoothing) * new_mean
-            std = np.maximum(
-                cfg.smoothing * std + (1 - cfg.smoothing) * new_std, cfg.min_std * self._uw
-            )
+        rounds = [(cfg.candidates, cfg.iterations, cfg.give_up_after)]
+        while rounds:
+            n_cand, n_iter, give_up = rounds.pop(0)
+            found_at = None
+            for r_it in range(1, n_iter + 1):
+                it += 1
+                batch = self._sample(mean, std, n_cand)
+                if extra:
+                    e = np.stack([self._clip(s) for s in extra])
+                    batch[: len(e)] = e
+                    extra = []
+                if best[2] is not None:
+                    batch[-1] = best[2]
+                tube, viol, cost = self.evaluate(x, bound, batch, mode, sd_fn)
+                evaluated += len(batch)
+                # Lexicographic score: feasible first (by cost), then by violation.
+                order = np.lexsort((cost, viol))
+                i = order[0]
+                if (viol[i], cost[i]) < best[:2]:
+                    best = (viol[i], cost[i], batch[i].copy(), i)
+                    best_tube = tube.select(i)
+                if best[0] <= 0 and found_at is None:
+                    found_at = r_it
+                if found_at is not None and r_it - found_at >= cfg.stop_after_feasible:
+                    break
+                if found_at is None and r_it >= give_up and best[0] > cfg.give_up_violation:
+                    break
+                elite = batch[order[: cfg.elite]]
+                new_mean = elite.mean(axis=0)
+                new_std = elite.std(axis=0)
+                mean = cfg.smoothing * mean + (1 - cfg.smoothing) * new_mean
+                std = np.maximum(
+                    cfg.smoothing * std + (1 - cfg.smoothing) * new_std, cfg.min_std * self._uw
+                )
+            if 0.0 < best[0] < cfg.polish_violation and len(rounds) == 0 and n_cand != cfg.polish_candidates:
+                # close to feasible: one larger round centred on the best sequence so far
+                mean = best[2].copy()
+                std = np.maximum(0.1 * self._uw, cfg.min_std * self._uw) * np.ones_like(mean)
+                rounds.append((cfg.polish_candidates, cfg.polish_iterations, cfg.polish_iterations))
         feasible = bool(best[0] <= 0.0)
         status = "certified" if feasible else (
             "uncertified" if best_tube is not None and not best_tube.certified[0] else "infeasible"

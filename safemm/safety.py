@@ -43,10 +43,12 @@ class QuadReturn:
     there: a cascaded PD law with the learned wind as feed-forward.
 
     Outer loop: desired accelerations ``a_y = -k_p (y - y_ref) - k_d v_y``,
-    ``a_z = -k_p (z - z_ref) - k_d v_z``; the thrust vector that produces them against
+    ``a_z = -k_pz (z - z_ref) - k_dz v_z``; the thrust vector that produces them against
     gravity and the wind estimate ``(w1, w2)`` (eq. (23)) is
-    ``F = (a_y - w1, a_z + a_g - w2)``, giving ``u1 = |F|`` (saturated) and the roll
-    target ``theta_ref = atan2(-F_y, F_z)`` (bounded by ``max_tilt``). Inner loop:
+    ``F = (a_y - w1, a_z + a_g - w2)``, giving the roll target
+    ``theta_ref = atan2(-F_y, F_z)`` (bounded by ``max_tilt``) and the thrust
+    ``u1 = F_z / cos(theta) * max(cos(theta - theta_ref), 0)`` (vertical priority, faded
+    out when the vehicle is far from its roll target, saturated). Inner loop:
     ``u2 = -k_theta (theta - theta_ref) - k_omega omega`` saturated to ``U``.
     Evaluated continuously by the plant (``hold = "continuous"``).
     """
@@ -59,15 +61,19 @@ class QuadReturn:
     """Gravity (m/s^2)."""
     wind: Callable[[np.ndarray], np.ndarray] | None = None
     """Wind estimate ``z (..., 1) -> (..., 2)`` (the GP mean), None for none."""
-    k_p: float = 4.0
-    """Position gain (1/s^2)."""
-    k_d: float = 4.0
-    """Velocity gain (1/s)."""
-    k_theta: float = 16.0
+    k_p: float = 1.0
+    """Horizontal position gain (1/s^2)."""
+    k_d: float = 2.0
+    """Horizontal velocity gain (1/s)."""
+    k_pz: float = 4.0
+    """Altitude gain (1/s^2)."""
+    k_dz: float = 4.0
+    """Vertical velocity gain (1/s)."""
+    k_theta: float = 25.0
     """Roll gain (1/s^2)."""
     k_omega: float = 8.0
     """Roll-rate gain (1/s)."""
-    max_tilt: float = 0.6
+    max_tilt: float = 0.8
     """Bound on the roll target (rad)."""
     hold: str = "continuous"
 
@@ -75,11 +81,13 @@ class QuadReturn:
         y, vy, z, vz, th, om = x
         w1, w2 = (0.0, 0.0) if self.wind is None else np.asarray(self.wind(np.array([[z]])))[0]
         ay = -self.k_p * (y - self.target[0]) - self.k_d * vy
-        az = -self.k_p * (z - self.target[1]) - self.k_d * vz
+        az = -self.k_pz * (z - self.target[1]) - self.k_dz * vz
         fy, fz = ay - w1, az + self.a_g - w2
-        fz = max(fz, 0.1)
+        fz = max(fz, 0.5)
         th_ref = float(np.clip(np.arctan2(-fy, fz), -self.max_tilt, self.max_tilt))
-        u1 = fz / np.cos(th) if abs(th) < 1.2 else fz
+        # vertical priority: the thrust that gives fz at the current tilt, faded out when
+        # the vehicle is far from its roll target
+        u1 = fz / max(np.cos(th), 0.3) * max(np.cos(th - th_ref), 0.0)
         u2 = -self.k_theta * (th - th_ref) - self.k_omega * om
         lo, hi = self.input_box.lo, self.input_box.hi
         return np.array([np.clip(u1, lo[0], hi[0]), np.clip(u2, lo[1], hi[1])])

@@ -68,8 +68,8 @@ class TabulatedBound:
         if not np.all(np.isfinite(domain.stacked())) or np.any(domain.width <= 0):
             raise ValueError(f"the tabulated domain must be bounded with positive width: {domain}")
         cells = np.broadcast_to(np.asarray(cells, dtype=int), (q,)).copy()
-        if np.any(cells < 1):
-            raise ValueError(f"cells must be positive, got {cells.tolist()}")
+        if np.any(cells < 1) or np.any(cells >= 1 << 16):
+            raise ValueError(f"cells must be in [1, 65535] per axis, got {cells.tolist()}")
         cell = domain.width / cells
         axes = [domain.lo[i] + cell[i] * np.arange(cells[i] + 1) for i in range(q)]
         if q == 1:

@@ -73,6 +73,8 @@ class OdePlant:
         Standard deviation of the observation noise (units of ``w``).
     seed : int or numpy.random.Generator, optional
         Seed of the observation noise.
+    policy_dt : float
+        Sample-and-hold period of a feedback law passed to :meth:`step` (s).
     """
 
     def __init__(
@@ -84,6 +86,7 @@ class OdePlant:
         path_points: int = 21,
         obs_noise: float = 0.0,
         seed=None,
+        policy_dt: float = 0.01,
     ) -> None:
         if not callable(truth):
             raise TypeError(f"truth must be callable z (..., q) -> (..., p), got {truth!r}")
@@ -96,6 +99,9 @@ class OdePlant:
         self.system, self.h = system, float(h)
         self._truth = truth
         self.path_points, self.obs_noise = int(path_points), float(obs_noise)
+        if not (np.isfinite(policy_dt) and policy_dt > 0):
+            raise ValueError(f"policy_dt must be positive, got {policy_dt!r}")
+        self.policy_dt = float(policy_dt)
         self._rng = np.random.default_rng(seed)
         self._gp = list(system.gp_inputs)
         self.state = np.zeros(system.n)
@@ -121,7 +127,10 @@ class OdePlant:
         return rhs
 
     def step(self, u) -> StepOutcome:
-        """Integrate ``x' = f(x, u, g(x))`` over one control step with ``u`` held."""
+        """Integrate ``x' = f(x, u, g(x))`` over one control step with ``u`` held, or with
+        a feedback law ``u(x)`` (a callable) sampled and held every ``policy_dt``."""
+        if callable(u):
+            return self._step_policy(u)
         u = check_input(self.system, u)
         t = np.linspace(0.0, self.h, self.path_points)
         rhs = self._rhs(u)
@@ -136,6 +145,29 @@ class OdePlant:
         if w is not None and self.obs_noise > 0:
             w = w + self.obs_noise * self._rng.standard_normal(w.shape)
         return StepOutcome(x=self.state.copy(), path=path, path_t=t, z_obs=z, w_obs=w)
+
+    def _step_policy(self, policy) -> StepOutcome:
+        n_hold = max(1, int(round(self.h / self.policy_dt)))
+        dt = self.h / n_hold
+        per = max(2, -(-self.path_points // n_hold))
+        ts, path = [0.0], [self.state.copy()]
+        u = None
+        for k in range(n_hold):
+            u = check_input(self.system, policy(self.state))
+            grid = np.linspace(0.0, dt, per)
+            sol = solve_ivp(self._rhs(u), (0.0, dt), self.state, method="DOP853",
+                            t_eval=grid, rtol=1e-10, atol=1e-12)
+            if not sol.success:
+                raise RuntimeError(f"solve_ivp failed on {self.system.name}: {sol.message}")
+            ts.extend(k * dt + grid[1:])
+            path.extend(sol.y.T[1:])
+            self.state = sol.y[:, -1].copy()
+        rhs = self._rhs(u)
+        z, w = measure_unknown(self.system, self.state, u, rhs(self.h, self.state))
+        if w is not None and self.obs_noise > 0:
+            w = w + self.obs_noise * self._rng.standard_normal(w.shape)
+        return StepOutcome(x=self.state.copy(), path=np.array(path), path_t=np.array(ts),
+                           z_obs=z, w_obs=w)
 
     def render(self) -> None:
         """ODE plants have no camera."""

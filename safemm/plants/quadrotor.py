@@ -115,14 +115,20 @@ class QuadrotorPlant:
         self.data.xfrc_applied[self._body, 1:3] = self.mass * g
 
     def step(self, u) -> StepOutcome:
-        """Hold ``u = (u1, u2)`` for ``h``; returns the path at every physics step."""
+        """Hold ``u = (u1, u2)`` for ``h``, or apply a feedback law ``u(x)`` (a callable,
+        e.g. the safety controller) at every physics step; returns the path at every
+        physics step."""
         mujoco = _mujoco()
-        u = check_input(self.system, u)
+        policy = u if callable(u) else None
+        u = check_input(self.system, policy(self._read()) if policy else u)
         self.data.ctrl[self._act] = u
         qz, dz = self._qadr[1]
         path = np.empty((self.substeps + 1, self.system.n))
         path[0] = self._read()
         for k in range(self.substeps):
+            if policy is not None and k:
+                u = check_input(self.system, policy(path[k]))
+                self.data.ctrl[self._act] = u
             z_mid = self.data.qpos[qz] + 0.5 * self.dt * self.data.qvel[dz]
             self._apply_wind(z_mid)
             mujoco.mj_step(self.model, self.data)
