@@ -96,7 +96,7 @@ def _loggers(args, scn):
     return factory
 
 
-def _print_summary(summary: dict, stream=sys.stdout) -> None:
+def _print_summary(summary: dict, stream=None) -> None:
     st = summary["solve_time_s"]
     ms = {k: (v * 1e3 if isinstance(v, float) and math.isfinite(v) else float("nan")) for k, v in st.items()}
     state = "INTERRUPTED" if summary.get("interrupted") else (
@@ -107,7 +107,7 @@ def _print_summary(summary: dict, stream=sys.stdout) -> None:
         f"containment {summary['containment']['violations']} violations of "
         f"{summary['containment']['checked']} checked; planning median {ms['median']:.1f} ms, "
         f"p95 {ms['p95']:.1f} ms, max {ms['max']:.1f} ms",
-        file=stream,
+        file=stream or sys.stdout,
     )
 
 

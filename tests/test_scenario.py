@@ -350,9 +350,9 @@ CASES = [
     ("car_paper", [(None, EXTRA_UNSAFE.format(4.9, -5.1, 7.1, 5.1))], ["goal box", "inside unsafe[5]"]),
     ("car_paper", [(None, EXTRA_UNSAFE.format(4.9, -5.1, 6.0, 5.1) + EXTRA_UNSAFE.format(6.0, -5.1, 7.1, 5.1))], ["goal box", "no point outside the union"]),
     # step lengths
-    ("car", [("physics_dt = 0.002", "physics_dt = 0.003")], ["h = 0.5", "physics_dt = 0.003", "whole multiple"]),
-    ("car", [("physics_dt = 0.002", "physics_dt = 0.75")], ["whole multiple"]),
-    ("car", [("physics_dt = 0.002", "physics_dt = 0.0")], ["physics_dt must be positive"]),
+    ("car", [("physics_dt = 0.001", "physics_dt = 0.003")], ["h = 0.5", "physics_dt = 0.003", "whole multiple"]),
+    ("car", [("physics_dt = 0.001", "physics_dt = 0.75")], ["whole multiple"]),
+    ("car", [("physics_dt = 0.001", "physics_dt = 0.0")], ["physics_dt must be positive"]),
     ("car_paper", [("\nh = 0.05", "\nh = 0.0")], ["h must be positive"]),
     ("car_paper", [("\nh = 0.05", "\nh = inf")], ["h must be finite"]),
     ("car_paper", [("horizon = 4", "horizon = 0")], ["horizon must be positive, got 0"]),
@@ -426,10 +426,10 @@ def test_physics_dt_tolerance_accepts_float_rounding(tmp_path):
     # 0.3 / 0.1 = 2.9999999999999996 in floating point: a whole multiple within 1e-9
     assert 0.3 / 0.1 != 3
     h = ("\nh = 0.5 ", "\nh = 0.3 ")
-    s = _load(tmp_path, _edit("car", h, ("physics_dt = 0.002", "physics_dt = 0.1")))
+    s = _load(tmp_path, _edit("car", h, ("physics_dt = 0.001", "physics_dt = 0.1")))
     assert (s.h, s.physics_dt) == (0.3, 0.1)
     with pytest.raises(ScenarioError, match="whole multiple"):
-        _load(tmp_path, _edit("car", h, ("physics_dt = 0.002", "physics_dt = 0.1000001")))
+        _load(tmp_path, _edit("car", h, ("physics_dt = 0.001", "physics_dt = 0.1000001")))
 
 
 def test_gp_domain_that_misses_the_start_warns(tmp_path):

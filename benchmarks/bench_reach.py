@@ -1,0 +1,84 @@
+"""Reachable-tube rollouts: time per candidate input sequence.
+
+    python benchmarks/bench_reach.py [--repeats 7]
+
+The quadrotor's tube over its horizon (5 steps x 8 sub-steps) and the car's (4 x 7), one
+sequence and 1024 at once, certified integrator on the certified GP bound (cell tables),
+numpy implementation vs the compiled (numba) twin with 1 and 2 threads, and the paper's
+RK4 (numpy) for reference. Prints medians and the ratio to the numpy certified baseline
+measured in the same run.
+"""
+
+import argparse
+import time
+
+import numba
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from safemm import Box
+from safemm.gp import GPLearner
+from safemm.plants import ReferenceWind, reference_ice
+from safemm.reach import reach_tube
+from safemm.scenario import load_scenario
+from safemm.tables import TabulatedBound
+
+
+def _setup(name):
+    scn = load_scenario(name)
+    system = scn.system_obj()
+    g = scn.gp
+    gp = GPLearner(sigma_f=g.sigma_f, length_scale=g.length_scale, sigma_n=g.sigma_n,
+                   beta=g.beta, domain_lo=g.domain_lo, domain_hi=g.domain_hi)
+    rng = np.random.default_rng(0)
+    q = len(system.gp_inputs)
+    z = rng.uniform(g.domain_lo, g.domain_hi, size=(60, q))
+    truth = ReferenceWind() if system.name == "quadrotor" else reference_ice()
+    gp.fit(z, truth(z))
+    cells = (2000,) if q == 1 else (120, 120)
+    table = TabulatedBound.from_bound(gp, Box(g.domain_lo, g.domain_hi), cells)
+    U = rng.uniform(scn.input_box.lo, scn.input_box.hi, size=(1024, scn.horizon, system.m))
+    if system.name == "quadrotor":
+        U = 0.5 * U + np.array([10.0, 0.0])
+        U = np.clip(U, scn.input_box.lo, scn.input_box.hi)
+    return scn, system, table, U
+
+
+def _time(fn, repeats):
+    fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    args = ap.parse_args()
+    print(f"{'system':<10} {'N':>5} {'variant':<22} {'us/sequence':>12} {'x numpy':>8}")
+    for name in ("quad_paper", "car_paper"):
+        scn, system, table, U = _setup(name)
+        x0 = Box.point(scn.x0)
+        for n in (1, 1024):
+            u = U[:n]
+
+            def run(backend, method="certified"):
+                return lambda: reach_tube(system, table, x0, u, scn.h, scn.substeps, method,
+                                          backend=backend)
+
+            base = _time(run("numpy"), max(2, args.repeats // 2))
+            rows = [("numpy certified", base)]
+            for threads in (1, 2):
+                numba.set_num_threads(threads)
+                rows.append((f"compiled, {threads} thread(s)", _time(run("compiled"), args.repeats)))
+            rows.append(("numpy rk4 (paper)", _time(run("numpy", "rk4"), max(2, args.repeats // 2))))
+            for label, t in rows:
+                print(f"{system.name:<10} {n:>5} {label:<22} {t / n * 1e6:>12.1f} {base / t:>8.1f}")
+
+
+if __name__ == "__main__":
+    with threadpool_limits(1):
+        main()

@@ -1,0 +1,146 @@
+"""Algorithm 1 in closed loop against the plants."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from safemm import Box
+from safemm.loop import SAFETY, SafeController, run_scenario
+from safemm.scenario import load_scenario
+
+MODES = ("goal", "explore", "fallback")
+
+
+def _check_records(records, scn):
+    for r in records:
+        assert r.mode in MODES
+        assert r.plant_path.shape[1] == len(scn.x0)
+        np.testing.assert_allclose(r.plant_path[-1], r.x_next)
+        if r.containment_checked:
+            assert np.all(r.predicted_lo <= r.predicted_hi)
+        for b in scn.unsafe:
+            assert not np.any(np.all((r.plant_path >= b.lo) & (r.plant_path <= b.hi), axis=1))
+
+
+@pytest.mark.parametrize("name, budget", [("car_paper", 30), ("quad_paper", 60)])
+def test_paper_scenarios_reach_the_goal_safely(name, budget):
+    scn = load_scenario(name)
+    records = []
+    s = run_scenario(scn, steps=budget, progress=False, on_step=records.append)
+    print(f"\n{name}: {s}")
+    assert s["reached_goal"], s
+    assert s["unsafe_entries"] == 0
+    assert s["containment"]["violations"] == 0 and s["containment"]["checked"] > 0
+    # the explore phase is visible: the goal is not feasible from the first step
+    assert s["modes"]["explore"] >= 1 and s["first_goal_step"] >= 1
+    assert s["modes"]["goal"] >= 1
+    assert scn.goal.contains(records[-1].x_next)
+    _check_records(records, scn)
+    # the learner got one observation per step at most
+    assert s["gp_size"] <= len(scn.initial_observations) + s["steps"]
+
+
+def test_fallback_branch_keeps_the_car_safe():
+    """A band so wide that no plan is certified: every step falls back to the saved plan
+    (Pi_0: all safety actions), the brake, and the car never enters an unsafe box."""
+    scn = load_scenario("car_paper")
+    scn = dataclasses.replace(scn, gp=dataclasses.replace(scn.gp, beta=2000.0),
+                              x0=(-1.0, 0.0, 0.0, 20.0))
+    records = []
+    s = run_scenario(scn, steps=6, progress=False, on_step=records.append)
+    assert s["modes"]["fallback"] == 6 and s["unsafe_entries"] == 0
+    assert records[0].u[0] == pytest.approx(-20.0 / scn.h)  # a = -v / h, within U here
+    assert abs(records[-1].x_next[3]) < 1e-6  # stopped
+    assert scn.safe.contains(records[-1].x_next)
+    assert all(r.containment_checked and r.contained for r in records)
+
+
+def test_fallback_shifts_the_saved_plan_then_uses_the_safety_controller():
+    """Explore once with a normal band, then make every problem infeasible: the saved
+    explore plan is executed action by action (line 11), then pi_safe takes over."""
+    scn = load_scenario("quad_paper")
+    records = []
+    state = {"k": 0}
+
+    def on_step(rec):
+        records.append(rec)
+
+    from safemm import loop as L
+
+    orig = L.Planner.solve
+
+    def solve(self, x, bound, mode, **kw):
+        res = orig(self, x, bound, mode, **kw)
+        if state["k"] >= 2:  # after two steps nothing is feasible any more
+            res = dataclasses.replace(res, feasible=False, status="infeasible")
+        if mode == "explore":
+            state["k"] += 1
+        return res
+
+    L.Planner.solve = solve
+    try:
+        s = run_scenario(scn, steps=10, progress=False, on_step=on_step)
+    finally:
+        L.Planner.solve = orig
+    modes = [r.mode for r in records]
+    assert modes[:2] == ["explore", "explore"] and set(modes[2:]) == {"fallback"}
+    saved = records[1].plan_inputs
+    for i in range(1, 5):  # the saved plan's remaining actions, in order
+        np.testing.assert_allclose(records[1 + i].u, saved[i])
+    assert not records[6].containment_checked  # the safety feedback law drives step 6
+    assert s["unsafe_entries"] == 0
+    assert s["containment"]["violations"] == 0
+
+
+def test_controller_starts_from_all_safety_actions():
+    scn = load_scenario("car_paper")
+    from safemm.loop import build_episode
+
+    ep = build_episode(scn)
+    assert ep.controller.plan == [SAFETY] * scn.horizon
+    assert isinstance(ep.controller, SafeController)
+
+
+def test_mujoco_quadrotor_reaches_the_goal_safely():
+    scn = load_scenario("quad")
+    s = run_scenario(scn, steps=60, progress=False, frames=False)
+    print(f"\nquad (mujoco): {s}")
+    assert s["plant"] == "mujoco"
+    assert s["reached_goal"] and s["unsafe_entries"] == 0
+    assert s["containment"]["violations"] == 0
+    assert s["modes"]["explore"] >= 1
+
+
+def test_interrupted_run_still_closes_loggers():
+    scn = load_scenario("car_paper")
+    events = []
+
+    class Probe:
+        def begin(self, info, gp):
+            events.append("begin")
+
+        def log_step(self, record, gp):
+            events.append("step")
+            if record.k == 1:
+                raise KeyboardInterrupt
+
+        def end(self, summary):
+            events.append(("end", summary["interrupted"], summary["steps"]))
+
+    with pytest.raises(KeyboardInterrupt):
+        run_scenario(scn, loggers=[Probe()], steps=10, progress=False)
+    assert events[0] == "begin" and events[-1][0] == "end" and events[-1][1] is True
+
+
+def test_bad_step_limit():
+    with pytest.raises(ValueError, match="step limit"):
+        run_scenario(load_scenario("car_paper"), steps=0, progress=False)
+
+
+def test_start_outside_the_safe_box_is_rejected():
+    scn = load_scenario("car_paper")
+    with pytest.raises(ValueError, match="x0"):
+        dataclasses.replace(scn, x0=(3.0, 0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="goal"):
+        dataclasses.replace(scn, goal=Box([3.2, -0.5, -1, -1], [4.3, 0.5, 1, 1]))
