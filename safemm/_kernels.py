@@ -99,6 +99,71 @@ def _d(code, prm, x, u, w, xh, wh, out):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def _sin_range(lo, hi):
+    mn = -1.0 if _has(lo, hi, -_HALF_PI) else min(math.sin(lo), math.sin(hi))
+    mx = 1.0 if _has(lo, hi, _HALF_PI) else max(math.sin(lo), math.sin(hi))
+    return mn, mx
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _cos_range(lo, hi):
+    mn = -1.0 if _has(lo, hi, math.pi) else min(math.cos(lo), math.cos(hi))
+    mx = 1.0 if _has(lo, hi, 0.0) else max(math.cos(lo), math.cos(hi))
+    return mn, mx
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _e(code, prm, lo, hi, u, wlo, whi, slo, shi):
+    """Both corners of eq. (10) at once, ``slo = d(lo, u, wlo, hi, whi)`` and
+    ``shi = d(hi, u, whi, lo, wlo)``, sharing the ranges of sin and cos: for ordered
+    arguments the tight decompositions of the two corners are the minimum and maximum of
+    the same range, and the product decomposition the minimum and maximum of the same
+    four products (same operations as :func:`_d`, so the same floating-point results)."""
+    if code == CAR:
+        l_f, l_r = prm[0], prm[1]
+        beta = math.atan(l_r / (l_f + l_r) * math.tan(u[1]))
+        a = lo[2] + beta
+        b = hi[2] + beta
+        cmin, cmax = _cos_range(a, b)
+        smin, smax = _sin_range(a, b)
+        v0, v1 = lo[3], hi[3]
+        p1, p2, p3, p4 = v0 * cmin, v1 * cmin, v0 * cmax, v1 * cmax
+        slo[0] = min(min(p1, p2), min(p3, p4))
+        shi[0] = max(max(p1, p2), max(p3, p4))
+        p1, p2, p3, p4 = v0 * smin, v1 * smin, v0 * smax, v1 * smax
+        slo[1] = min(min(p1, p2), min(p3, p4))
+        shi[1] = max(max(p1, p2), max(p3, p4))
+        c = math.sin(beta) / l_r
+        if c >= 0.0:
+            slo[2] = c * v0
+            shi[2] = c * v1
+        else:
+            slo[2] = c * v1
+            shi[2] = c * v0
+        q1 = (1.0 - whi[0]) * u[0]
+        q2 = (1.0 - wlo[0]) * u[0]
+        slo[3] = min(q1, q2)
+        shi[3] = max(q1, q2)
+    else:
+        a_g = prm[0]
+        smin, smax = _sin_range(lo[4], hi[4])
+        cmin, cmax = _cos_range(lo[4], hi[4])
+        u1 = u[0]
+        slo[0] = lo[1]
+        shi[0] = hi[1]
+        slo[1] = -max(u1 * smax, u1 * smin) + wlo[0]
+        shi[1] = -min(u1 * smin, u1 * smax) + whi[0]
+        slo[2] = lo[3]
+        shi[2] = hi[3]
+        slo[3] = min(u1 * cmin, u1 * cmax) - a_g + wlo[1]
+        shi[3] = max(u1 * cmax, u1 * cmin) - a_g + whi[1]
+        slo[4] = lo[5]
+        shi[4] = hi[5]
+        slo[5] = u[1]
+        shi[5] = u[1]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _bound2(origin, top, cell, cells, tmin, tmax, flo, fhi, zlo, zhi, wlo, whi, a, b, kk):
     """Cell-table query of :class:`safemm.tables.TabulatedBound` (2-D layout; a 1-D table
     is passed with a dummy second axis of one cell)."""
@@ -143,8 +208,7 @@ def _emb(code, prm, gpi, tab1, tab2, lo, hi, u, res, slo, shi, zlo, zhi, wlo, wh
         zhi[i] = hi[gpi[i]]
     _bound2(origin, top, cell, cells, tmin1, tmax1, flo, fhi, zlo, zhi, wlo, whi,
             ib[0], ib[1], ib[2])
-    _d(code, prm, lo, u, wlo, hi, whi, slo)  # eq. (10), lower corner
-    _d(code, prm, hi, u, whi, lo, wlo, shi)  # eq. (10), upper corner
+    _e(code, prm, lo, hi, u, wlo, whi, slo, shi)  # eq. (10), both corners
     for i in range(lo.shape[0]):
         slo[i] -= res[i]
         shi[i] += res[i]
