@@ -217,7 +217,12 @@ def build_episode(scn, *, plant=None) -> Episode:
         input_box=scn.input_box,
         cost=CostSpec(c.explore, c.goal_dims, c.explore_dims, c.alpha, c.altitude_index),
         search=SearchConfig(
-            candidates=p.candidates, iterations=p.iterations, elite=p.elite, integrator=p.integrator
+            candidates=p.candidates,
+            iterations=p.iterations,
+            elite=p.elite,
+            integrator=p.integrator,
+            polish_candidates=p.polish_candidates,
+            polish_iterations=p.polish_iterations,
         ),
         residual=None if p.residual is None else np.asarray(p.residual, float),
         seed=scn.seed,
@@ -347,6 +352,11 @@ def run_scenario(
     """
     ep = build_episode(scn, plant=plant)
     bound = _bound_for(ep)
+    # Load (or compile) the rollout kernels now, so that the first step's planning time
+    # measures planning and not the JIT.
+    ep.planner.evaluate(np.array(scn.x0, float), bound,
+                        np.broadcast_to(scn.input_box.center, (2, scn.horizon, ep.system.m)),
+                        "goal", lambda z: ep.gp.predict(z)[1])
     snap0 = _snapshot(ep, None, None, bound)
     loggers = list(loggers(ep.info, snap0) if callable(loggers) else loggers)
     limit = scn.max_steps if steps is None else int(steps)

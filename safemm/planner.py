@@ -72,9 +72,9 @@ class SearchConfig:
     polish_violation: float = 0.3
     """A search that ends infeasible but closer than this gets a second, larger round
     (``polish_candidates`` per iteration, ``polish_iterations`` more iterations)."""
-    polish_candidates: int = 1024
+    polish_candidates: int = 512
     """Sequences per iteration of the polishing round."""
-    polish_iterations: int = 4
+    polish_iterations: int = 3
     """Iterations of the polishing round."""
 
 

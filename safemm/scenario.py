@@ -329,12 +329,17 @@ class CostConfig:
 class PlannerConfig:
     """Settings of the sampling-based (cross-entropy) MPC planner."""
 
-    candidates: int = 512
+    candidates: int = 256
     """Input sequences sampled per iteration (1)."""
-    iterations: int = 6
+    iterations: int = 4
     """Cross-entropy iterations per plan (1)."""
-    elite: int = 32
+    elite: int = 24
     """Best candidates refitting the sampling distribution (1), at most ``candidates``."""
+    polish_candidates: int = 512
+    """Sequences per iteration of the polishing round run when a search ends close to
+    feasible (1)."""
+    polish_iterations: int = 3
+    """Iterations of the polishing round (1)."""
     integrator: str = "certified"
     """Integrator of the embedding system: ``"certified"`` (sound) or ``"rk4"``."""
     residual: tuple[float, ...] | None = None
@@ -342,7 +347,7 @@ class PlannerConfig:
     (state unit per second); None: 0."""
 
     def __post_init__(self) -> None:
-        for name in ("candidates", "iterations", "elite"):
+        for name in ("candidates", "iterations", "elite", "polish_candidates", "polish_iterations"):
             object.__setattr__(self, name, _int(getattr(self, name), f"planner.{name}", 1))
         if self.elite > self.candidates:
             raise ScenarioError(
@@ -722,7 +727,10 @@ _GP_REQUIRED = ("sigma_f", "length_scale", "sigma_n", "domain_lo", "domain_hi")
 _GP_OPTIONAL = ("beta", "bound", "cells")
 _COST_REQUIRED = ("explore",)
 _COST_OPTIONAL = ("goal_dims", "explore_dims", "alpha", "altitude_index")
-_PLANNER_OPTIONAL = ("candidates", "iterations", "elite", "integrator", "residual")
+_PLANNER_OPTIONAL = (
+    "candidates", "iterations", "elite", "integrator", "residual", "polish_candidates",
+    "polish_iterations",
+)  # fmt: skip
 
 
 def _unknown_key_message(
