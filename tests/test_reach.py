@@ -208,3 +208,45 @@ def test_bad_input(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         reach_tube(**args)
+
+
+def _gp_band_case():
+    from safemm.gp import GPLearner
+    from safemm.plants import ReferenceWind
+
+    gp = GPLearner(sigma_f=5.0, length_scale=2.0, sigma_n=0.1, beta=3.0,
+                   domain_lo=[-3.0], domain_hi=[13.0])
+    z = np.array([[-2.0], [-1.0], [0.0], [1.5]])
+    gp.fit(z, ReferenceWind()(z))
+    return gp
+
+
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+def test_tube_contains_trajectories_driven_by_the_gp_band(backend):
+    """The quadrotor with the wind anywhere in the GP's band ``mean +- beta sd`` at the
+    current altitude (extremes and bang-bang between them): the certified tube on the
+    GP's certified bound (through its cell tables) contains every trajectory."""
+    gp = _gp_band_case()
+    table = TabulatedBound.from_bound(gp, Box([-3.0], [13.0]), 2000)
+    system = QUAD
+    box0 = Box([-3.02, -0.05, -0.27, -0.05, -0.01, -0.02], [-2.98, 0.05, -0.23, 0.05, 0.01, 0.02])
+    rng = np.random.default_rng(21)
+    seqs = _sequences(system, 4, 0.5, 2, rng) + np.array([6.0, 0.0])
+    seqs = np.clip(seqs, system.input_box.lo, system.input_box.hi)
+    tube = reach_tube(system, table, box0, seqs, 0.2, 8, backend=backend)
+    assert tube.certified.all()
+    worst = -np.inf
+    for i in range(len(seqs)):
+        sw = np.sort(rng.uniform(0, 0.8, size=8))
+        pick = rng.integers(0, 2, size=(9, 2))
+        laws = [
+            (lambda t, x: gp.band(x[2:3])[0], ()),
+            (lambda t, x: gp.band(x[2:3])[1], ()),
+            (lambda t, x: np.where(pick[np.searchsorted(sw, t)], *gp.band(x[2:3])[::-1]), tuple(sw)),
+        ]
+        for j, x0 in enumerate(start_points(box0, 3, rng)[::4]):
+            wfun, s = laws[j % 3]
+            ts, xs = simulate(system, x0, seqs[i], 0.2, lambda t, x, f=wfun: np.ravel(f(t, x)), s)
+            worst = max(worst, tube_violation(tube, ts, xs, i))
+    print(f"\nGP band ({backend}): worst violation {worst:.3g}")
+    assert worst <= TOL
