@@ -11,9 +11,10 @@ every step to the loggers and returns the run's summary.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Iterable
 
 import numpy as np
@@ -78,6 +79,12 @@ class SafeController:
         if self.committed:
             # a certified goal plan is being executed whole (line 5); no more planning
             self.plan = self.plan[1:] + [SAFETY]
+            if self.plan[0] is SAFETY:
+                # the plan is spent without the goal box reached (possible only outside
+                # the band's confidence): plan again
+                self.committed = False
+                events.append("goal plan executed without reaching the goal; planning again")
+        if self.committed:
             mode = "goal"
         else:
             warm = self._warm()
@@ -371,17 +378,22 @@ def run_scenario(
     bar = _Progress(limit, progress)
     try:
         reached = bool(ep.info.goal.contains(x))
+
+        def sd_fn(z):  # the GP's sigma at the box centres, eq. (22)
+            return gp.predict(z)[1]
+
         k = 0
         while not reached and k < limit:
             t_step = time.perf_counter()
-            sd_fn = lambda z: gp.predict(z)[1]  # noqa: E731  (eq. (22)'s sigma)
             dec = ctl.step(x, bound, sd_fn)
             rec = _execute(ep, k, x, dec, bound, t_step, frames)
-            records.append(rec)
             x = rec.x_next
             reached = bool(ep.info.goal.contains(x))
-            bound = _bound_for(ep)  # the GP was updated in _execute
             snap = _snapshot(ep, rec.tube_lo, rec.tube_hi, bound)
+            t_bound = time.perf_counter()
+            bound = _bound_for(ep)  # the GP was updated in _execute
+            rec = dataclasses.replace(rec, bound_time_s=time.perf_counter() - t_bound)
+            records.append(rec)
             for lg in loggers:
                 lg.log_step(rec, snap)
             if on_step is not None:
@@ -508,6 +520,10 @@ def _summary(ep: Episode, records: list[StepRecord], *, reached: bool, interrupt
             "median": _percentile(solve, 50),
             "p95": _percentile(solve, 95),
             "max": float(max(solve)) if solve else float("nan"),
+        },
+        "bound_time_s": {
+            "median": _percentile([r.bound_time_s for r in records], 50),
+            "max": float(max(r.bound_time_s for r in records)) if records else float("nan"),
         },
         "gp_size": int(ep.gp.n_obs_),
         "final_state": [float(v) for v in (records[-1].x_next if records else ep.info.x0)],

@@ -144,6 +144,8 @@ class StepRecord:
     """Human-readable events (mode changes, solver failures)."""
     frame: np.ndarray | None = None
     """Camera frame ``(H, W, 3)`` uint8 of the plant at ``t + h`` (MuJoCo plants)."""
+    bound_time_s: float = 0.0
+    """Wall time to rebuild the planner's disturbance bound after the GP update (s)."""
     containment_checked: bool = True
     """Whether a sound prediction existed to check ``contained`` against (False for a
     step driven by a continuous safety feedback law, whose inputs are not known ahead)."""
