@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["main", "build_parser", "run_command", "replay_command"]
+__all__ = ["main", "sim_main", "build_parser", "run_command", "replay_command"]
 
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
@@ -189,6 +189,20 @@ def replay_command(args: argparse.Namespace) -> int:
     else:
         print(json.dumps(summary, indent=2))
     return 0
+
+
+def sim_main(default: str, argv: list[str] | None = None) -> int:
+    """``safemm run`` for the ``sims/`` scripts: the built-in scenario ``default`` unless
+    ``--scenario`` names another built-in or a file; every other flag as ``safemm run``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--scenario" in argv:
+        i = argv.index("--scenario")
+        if i + 1 < len(argv) and not argv[i + 1].endswith(".toml"):
+            name = argv[i + 1]
+            del argv[i : i + 2]
+            return main(["run", name, *argv])
+        return main(["run", *argv])
+    return main(["run", default, *argv])
 
 
 def main(argv: list[str] | None = None) -> int:

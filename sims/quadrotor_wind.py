@@ -11,17 +11,11 @@ Open the recording with ``rerun logs/safemm-quad-*.rrd``; replay the MCAP with
 
 import sys
 
-from safemm.cli import main as safemm_main
+from safemm.cli import sim_main
 
 
-def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    name = "quad"
-    if "--scenario" in argv and not argv[argv.index("--scenario") + 1].endswith(".toml"):
-        i = argv.index("--scenario")
-        name = argv.pop(i + 1)
-        argv.pop(i)
-    return safemm_main(["run", name, *argv] if "--scenario" not in argv else ["run", *argv])
+def main() -> int:
+    return sim_main("quad")
 
 
 if __name__ == "__main__":

@@ -99,3 +99,13 @@ def test_sigint_mid_run_leaves_readable_logs(tmp_path):
         n = sum(1 for _ in reader.iter_messages())
     assert n > 0
     assert json.loads(meta["summary"]["json"] if "json" in meta["summary"] else json.dumps(meta["summary"]))
+
+
+def test_sim_scripts_entry_point(capsys):
+    from safemm.cli import sim_main
+
+    flags = ["--steps", "1", "--no-rrd", "--no-mcap", "--no-progress"]
+    assert sim_main("car_paper", flags) == 0
+    assert "car_paper (ode)" in capsys.readouterr().out
+    assert sim_main("car", ["--scenario", "quad_paper", *flags]) == 0
+    assert "quad_paper (ode)" in capsys.readouterr().out
