@@ -4,10 +4,13 @@
        The chassis frame's origin is the kinematic bicycle's reference point, on the ground,
        l_r = 3.3 m ahead of the rear axle and l_f = 2.2 m behind the front axle (eq. (14)).
        Planar chassis: slide X, slide Y, heave, yaw (no roll or pitch, as the kinematic
-       model). Four rolling wheels (spheres, spin hinges); the front wheels are steered by
-       stiff position servos with Ackermann angles set by safemm.plants.CarPlant. The
-       drive forces (actuators drive_*, along each wheel's heading) are computed by the plant
-       every physics step, proportional to the local road friction. -->
+       model). Four rolling wheels (spheres, spin hinges) carry the car on the road; the
+       front wheels are steered by stiff position servos with Ackermann angles set by
+       safemm.plants.CarPlant. The tyre forces in the road plane are stiff velocity servos at
+       the four wheel hubs (actuators hub_x_*, hub_y_*, chassis frame; implicit in
+       implicitfast): the lateral part is the kinematic bicycle's no-slip constraint (infinite
+       cornering stiffness), the longitudinal part the traction controller that realises
+       v' = (1 - g(X, Y)) a with g read from the road patch under the reference point. -->
   <compiler angle="radian"/>
 
   <option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="10"/>
@@ -19,8 +22,10 @@
         <geom contype="0" conaffinity="0" group="2" density="0"/>
       </default>
       <default class="tyre">
-        <!-- tyres collide only with the road (road patches: contype 0, conaffinity 1) -->
-        <geom type="sphere" size="0.35" contype="1" conaffinity="0" condim="3" priority="0"
+        <!-- tyres collide only with the road (road patches: contype 0, conaffinity 1);
+             frictionless contacts that carry the weight (the tyre forces in the road plane
+             are the hub servos) -->
+        <geom type="sphere" size="0.35" contype="1" conaffinity="0" condim="1" priority="0"
           friction="1 0.005 0.0001" density="0" group="3" rgba="0.1 0.1 0.1 0.3"/>
       </default>
       <default class="spin">
@@ -29,8 +34,11 @@
       <default class="steer">
         <joint type="hinge" axis="0 0 1" limited="true" range="-1.25 1.25"/>
       </default>
-      <default class="drive">
-        <general ctrllimited="true" ctrlrange="-30000 30000" gear="1 0 0 0 0 0"/>
+      <default class="hub">
+        <!-- 2e8 N s/m per hub and axis: with four hubs dt kv / mass = 620 at 1 ms (car of
+             1290 kg), so a velocity error decays to 0.16 % in one physics step (the damping
+             is implicit in implicitfast) -->
+        <velocity kv="2e8" ctrllimited="true" ctrlrange="-20 20"/>
       </default>
     </default>
   </default>
@@ -51,8 +59,11 @@
         rgba="0.6 0.75 0.9 0.8"/>
       <geom name="reference_point" class="visual" type="cylinder" pos="0 0 1.76" size="0.15 0.01"
         rgba="1 1 0 1"/>
-      <site name="drive_rl" pos="-3.3 0.8 0.35" size="0.05"/>
-      <site name="drive_rr" pos="-3.3 -0.8 0.35" size="0.05"/>
+      <!-- wheel hubs in the chassis frame: where the tyre forces act -->
+      <site name="hub_fl" pos="2.2 0.8 0.35" size="0.05"/>
+      <site name="hub_fr" pos="2.2 -0.8 0.35" size="0.05"/>
+      <site name="hub_rl" pos="-3.3 0.8 0.35" size="0.05"/>
+      <site name="hub_rr" pos="-3.3 -0.8 0.35" size="0.05"/>
       <camera name="track" mode="trackcom" pos="-14 0 10" xyaxes="0 -1 0 0.6 0 0.8" fovy="60"/>
       <camera name="top" mode="track" pos="0 0 25" xyaxes="1 0 0 0 1 0" fovy="60"/>
 
@@ -73,7 +84,6 @@
       <body name="steer_fl" pos="2.2 0.8 0.35">
         <inertial pos="0 0 0" mass="5" diaginertia="0.05 0.05 0.05"/>
         <joint name="steer_fl" class="steer"/>
-        <site name="drive_fl" pos="0 0 0" size="0.05"/>
         <body name="wheel_fl">
           <inertial pos="0 0 0" mass="20" diaginertia="0.8 1.2 0.8"/>
           <joint name="spin_fl" class="spin"/>
@@ -85,7 +95,6 @@
       <body name="steer_fr" pos="2.2 -0.8 0.35">
         <inertial pos="0 0 0" mass="5" diaginertia="0.05 0.05 0.05"/>
         <joint name="steer_fr" class="steer"/>
-        <site name="drive_fr" pos="0 0 0" size="0.05"/>
         <body name="wheel_fr">
           <inertial pos="0 0 0" mass="20" diaginertia="0.8 1.2 0.8"/>
           <joint name="spin_fr" class="spin"/>
@@ -98,15 +107,27 @@
   </worldbody>
 
   <actuator>
-    <!-- steering servos: about 300 rad/s natural frequency, critically damped -->
-    <position name="steer_fl" joint="steer_fl" kp="80000" kv="520" ctrllimited="true"
+    <!-- steering servos: kv implicit (dt kv = 118 x the steered inertia of 0.85 kg m^2);
+         kp = kv / dt makes them deadbeat, settling in about one physics step (CarPlant
+         rescales kp when the physics step is not the 1 ms here) -->
+    <position name="steer_fl" joint="steer_fl" kp="1e8" kv="1e5" ctrllimited="true"
       ctrlrange="-1.25 1.25"/>
-    <position name="steer_fr" joint="steer_fr" kp="80000" kv="520" ctrllimited="true"
+    <position name="steer_fr" joint="steer_fr" kp="1e8" kv="1e5" ctrllimited="true"
       ctrlrange="-1.25 1.25"/>
-    <!-- drive forces (N) along each wheel's heading, set by the plant every physics step -->
-    <general name="drive_fl" class="drive" site="drive_fl"/>
-    <general name="drive_fr" class="drive" site="drive_fr"/>
-    <general name="drive_rl" class="drive" site="drive_rl"/>
-    <general name="drive_rr" class="drive" site="drive_rr"/>
+    <!-- tyre forces: velocity servos (m/s) of each hub along the chassis x and y axes,
+         targets set by the plant from the bicycle's no-slip motion -->
+    <velocity name="hub_x_fl" class="hub" site="hub_fl" gear="1 0 0 0 0 0"/>
+    <velocity name="hub_y_fl" class="hub" site="hub_fl" gear="0 1 0 0 0 0"/>
+    <velocity name="hub_x_fr" class="hub" site="hub_fr" gear="1 0 0 0 0 0"/>
+    <velocity name="hub_y_fr" class="hub" site="hub_fr" gear="0 1 0 0 0 0"/>
+    <velocity name="hub_x_rl" class="hub" site="hub_rl" gear="1 0 0 0 0 0"/>
+    <velocity name="hub_y_rl" class="hub" site="hub_rl" gear="0 1 0 0 0 0"/>
+    <velocity name="hub_x_rr" class="hub" site="hub_rr" gear="1 0 0 0 0 0"/>
+    <velocity name="hub_y_rr" class="hub" site="hub_rr" gear="0 1 0 0 0 0"/>
+    <!-- wheel spin (rad/s): the wheels roll at the hub speed along their heading -->
+    <velocity name="spin_fl" joint="spin_fl" kv="1e4" ctrllimited="true" ctrlrange="-60 60"/>
+    <velocity name="spin_fr" joint="spin_fr" kv="1e4" ctrllimited="true" ctrlrange="-60 60"/>
+    <velocity name="spin_rl" joint="spin_rl" kv="1e4" ctrllimited="true" ctrlrange="-60 60"/>
+    <velocity name="spin_rr" joint="spin_rr" kv="1e4" ctrllimited="true" ctrlrange="-60 60"/>
   </actuator>
 </mujoco>

@@ -20,8 +20,8 @@
 
   <default>
     <default class="road">
-      <geom type="box" contype="0" conaffinity="1" condim="3" priority="1"
-        solref="0.004 1" solimp="0.95 0.99 0.001"/>
+      <!-- friction map, visual: the tyres collide with the plane "road" only -->
+      <geom type="box" contype="0" conaffinity="0" group="0"/>
     </default>
     <default class="marker">
       <geom type="box" contype="0" conaffinity="0" group="1"/>
@@ -35,6 +35,9 @@
 
   <worldbody>
     <light name="sun" pos="2 0 30" dir="0 0 -1" directional="true"/>
+    <!-- the collision surface: one frictionless plane (hidden group 3) -->
+    <geom name="road" type="plane" size="50 50 0.1" contype="0" conaffinity="1" condim="1"
+      priority="1" solref="0.004 1" solimp="0.95 0.99 0.001" group="3" rgba="0.3 0.3 0.32 1"/>
     <geom name="ice_0_0" class="road" pos="-5.875 -6.875 -0.05" size="0.125 0.125 0.05" friction="1.000000 0.005 0.0001" rgba="0.468 0.51 0.5775 1"/>
     <geom name="ice_0_1" class="road" pos="-5.875 -6.625 -0.05" size="0.125 0.125 0.05" friction="1.000000 0.005 0.0001" rgba="0.468 0.51 0.5775 1"/>
     <geom name="ice_0_2" class="road" pos="-5.875 -6.375 -0.05" size="0.125 0.125 0.05" friction="1.000000 0.005 0.0001" rgba="0.468 0.51 0.5775 1"/>

@@ -42,19 +42,23 @@ def test_patches_tile_the_road_with_ice_friction():
     model = load_model("scene_icy_road.xml")
     g_map = reference_ice()
     tyre = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "tyre_fl")
-    centres, mus, prios = [], [], []
+    centres, mus, colliding = [], [], []
     for i in range(layout.nx):
         for j in range(layout.ny):
             gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"ice_{i}_{j}")
             centres.append(model.geom_pos[gid].copy())
             mus.append(model.geom_friction[gid, 0])
-            prios.append(model.geom_priority[gid])
+            colliding.append(model.geom_contype[gid] | model.geom_conaffinity[gid])
             # each patch is a square of the grid spacing: adjacent, never overlapping
             np.testing.assert_allclose(model.geom_size[gid, :2], layout.size / 2)
     centres = np.array(centres)
     expected = layout.mu_dry * (1 - g_map(centres[:, :2])[:, 0])
     np.testing.assert_allclose(mus, expected, atol=1e-6)
-    assert min(prios) > model.geom_priority[tyre]
+    # the patches are the friction map only: the tyres collide with the plane "road"
+    assert max(colliding) == 0
+    road = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "road")
+    assert model.geom_type[road] == mujoco.mjtGeom.mjGEOM_PLANE
+    assert model.geom_conaffinity[road] & model.geom_contype[tyre]
     # centres on the grid: a patch's neighbours are exactly one patch size away
     xs, ys = np.unique(centres[:, 0].round(6)), np.unique(centres[:, 1].round(6))
     np.testing.assert_allclose(np.diff(xs), layout.size, atol=1e-6)

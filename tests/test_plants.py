@@ -216,8 +216,10 @@ def test_car_lost_share_depends_on_position_not_on_command():
             assert out.w_obs is not None, (a, delta)
             assert np.abs(out.z_obs - z0).max() < 0.02
             obs.append(out.w_obs[0])
-            assert abs(out.w_obs[0] - plant.truth(out.z_obs)[0]) <= 0.02
+            # measured 2e-9: the servos track v_ref = v0 + int (1 - g) a to 0.16 % a step
+            assert abs(out.w_obs[0] - plant.truth(out.z_obs)[0]) <= 1e-4
     obs = np.array(obs)
+    # X = 2 is a patch edge: the observations come from two neighbouring patches
     assert obs.max() - obs.min() <= 0.02
     assert plant.truth(z0)[0] > 0.15
     assert plant.warnings == 0
@@ -226,11 +228,9 @@ def test_car_lost_share_depends_on_position_not_on_command():
 
 def test_car_follows_the_bicycle_on_a_moderate_manoeuvre(car):
     """Speeds up to 2 m/s, steering jumps up to 0.3 rad, 2 s without restarting the
-    bicycle. Measured on this manoeuvre: 0.005 m (X), 0.008 m (Y), 0.0016 rad, 0.039 m/s;
-    ``python -m safemm.plants.mismatch`` gives per-step worst 0.014 m, 0.009 m, 0.004 rad,
-    0.11 m/s for speeds <= 2 m/s and jumps <= 0.6 rad. The tolerance is about twice this
-    manoeuvre's measurement: the steering servos' 15 ms transient and the tyres' soft
-    contacts are the mismatch (the straight-line test holds v to 2e-3)."""
+    bicycle. Measured on this manoeuvre: 9.7e-4 m (X), 2.1e-4 m (Y), 7e-5 rad (psi),
+    1e-4 m/s (v); the X error is the first-order position update of MuJoCo's
+    semi-implicit Euler (``a dt t / 2``). Tolerances about twice the measurement."""
     ode = OdePlant(car.system, car.truth, car.h, path_points=car.substeps + 1)
     x0 = np.array([-1.5, 0.0, 0.0, 0.0])
     car.reset(x0)
@@ -240,12 +240,57 @@ def test_car_follows_the_bicycle_on_a_moderate_manoeuvre(car):
         a, b = car.step(u), ode.step(u)
         worst = np.maximum(worst, np.abs(a.path - b.path).max(axis=0))
         if a.w_obs is not None:
-            assert abs(a.w_obs[0] - car.truth(a.z_obs)[0]) <= 0.01
-    assert np.all(worst <= [0.02, 0.02, 0.005, 0.08]), worst
+            assert abs(a.w_obs[0] - car.truth(a.z_obs)[0]) <= 1e-4
+    assert np.all(worst <= [2e-3, 5e-4, 2e-4, 3e-4]), worst
     assert car.warnings == 0
 
 
+def test_car_follows_the_bicycle_over_the_whole_input_box(car):
+    """Full steering swings (-pi/3 <-> pi/3) at speeds up to 5 m/s with the extreme
+    accelerations, the bicycle restarted from the car at every step (the planner's
+    per-step prediction). Measured: 1.4e-3 m (X), 1.5e-3 m (Y), 2.9e-4 rad (psi),
+    9.5e-3 m/s (v: the servos' residual of 0.16 % of the 7 m/s velocity jump in the first
+    physics step after a swing). ``python -m safemm.plants.mismatch --manoeuvres 60``:
+    worst 1.7e-3 m, 1.7e-3 m, 3e-4 rad, 9.6e-3 m/s."""
+    ode = OdePlant(car.system, car.truth, car.h, path_points=car.substeps + 1)
+    car.reset([0.0, 0.5, 0.4, 4.0])
+    worst, fastest = np.zeros(4), 0.0
+    top = np.pi / 3
+    for u in [(2.0, top), (0.0, -top), (-6.0, top), (6.0, -top), (-4.0, 0.0), (-6.0, top)]:
+        a = car.step(u)
+        ode.reset(a.path[0])
+        b = ode.step(u)
+        worst = np.maximum(worst, np.abs(a.path - b.path).max(axis=0))
+        fastest = max(fastest, np.abs(a.path[:, 3]).max())
+        if a.w_obs is not None:
+            assert abs(a.w_obs[0] - car.truth(a.z_obs)[0]) <= 1e-4
+    assert fastest > 4.9
+    assert np.all(worst <= [3e-3, 3e-3, 6e-4, 0.02]), worst
+    assert car.warnings == 0
+
+
+def test_car_tyres_carry_the_weight_through_steering_swings():
+    """The tyre contacts stay closed and carry the car's weight while the hub servos
+    swing the velocity (frictional contacts under stiff servos lifted the car)."""
+    plant = CarPlant(h=0.002, obs_window=0.001)
+    weight = -plant.model.opt.gravity[2] * plant.model.body_subtreemass[0]
+    force = np.zeros(6)
+    plant.reset([0.0, 0.0, 0.2, 5.0])
+    for k in range(150):
+        plant.step([6.0 if k < 75 else -6.0, np.pi / 3 if (k // 25) % 2 else -np.pi / 3])
+        assert plant.data.ncon >= 4, k  # 5 or more on patch edges
+        total = 0.0
+        for i in range(plant.data.ncon):
+            mujoco.mj_contactForce(plant.model, plant.data, i, force)
+            total += force[0]
+        assert 0.7 * weight <= total <= 1.3 * weight, (k, total / weight)
+    assert plant.warnings == 0
+    plant.close()
+
+
 def test_car_straight_line_is_exact_on_dry_and_ice(car):
+    """Measured: v within 5e-5 m/s; X within 1.5e-3 m, the first-order position update
+    ``a dt t / 2`` of MuJoCo's semi-implicit Euler."""
     ode = OdePlant(car.system, car.truth, car.h, path_points=car.substeps + 1)
     for x0 in ([-1.5, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 1.0]):
         car.reset(x0)
@@ -253,6 +298,7 @@ def test_car_straight_line_is_exact_on_dry_and_ice(car):
         for u in [(6.0, 0.0), (-4.0, 0.0)]:
             a, b = car.step(u), ode.step(u)
             np.testing.assert_allclose(a.x, b.x, atol=2e-3)
+            assert abs(a.x[3] - b.x[3]) <= 2e-4
 
 
 def test_lower_friction_patch_lowers_the_acceleration(car):
@@ -269,23 +315,29 @@ def test_lower_friction_patch_lowers_the_acceleration(car):
         out = car.step([4.0, 0.0])
         icy = out.x[3]
         assert icy == pytest.approx(0.5 * dry, rel=0.02)
-        assert out.w_obs[0] == pytest.approx(0.5, abs=0.01)
+        assert out.w_obs[0] == pytest.approx(0.5, abs=1e-3)
     finally:
         car.model.geom_friction[ids] = saved
 
 
-def test_patch_lookup_is_the_geom_the_tyres_touch(car):
+def test_patch_lookup_is_the_patch_under_each_tyre(car):
     car.reset([1.3, 0.4, 0.9, 0.0])
     tyres = {mujoco.mj_name2id(car.model, mujoco.mjtObj.mjOBJ_GEOM, f"tyre_{w}") for w in
              ("fl", "fr", "rl", "rr")}
+    road = mujoco.mj_name2id(car.model, mujoco.mjtObj.mjOBJ_GEOM, "road")
+    half = car.grid[2] / 2
     seen = 0
     for i in range(car.data.ncon):
         c = car.data.contact[i]
-        road = c.geom2 if c.geom1 in tyres else c.geom1
-        assert car.patch_at(c.pos[:2]) == road
-        assert c.friction[0] == pytest.approx(car.model.geom_friction[road, 0])
+        assert {c.geom1, c.geom2} <= tyres | {road} and road in (c.geom1, c.geom2)
+        patch = car.patch_at(c.pos[:2])
+        # the patch box returned by the lookup holds the contact point
+        assert np.all(np.abs(c.pos[:2] - car.model.geom_pos[patch][:2]) <= half + 1e-9)
+        assert car.truth(c.pos[:2])[0] == pytest.approx(
+            1 - car.model.geom_friction[patch, 0] / car.mu_dry
+        )
         seen += 1
-    assert seen >= 4
+    assert seen == 4
 
 
 def test_car_state_conventions(car):

@@ -1,29 +1,35 @@
 """The MuJoCo car on an icy road (paper section V-A, time-rescaled units).
 
-The controller's model is the kinematic bicycle with ``v' = (1 - g(X, Y)) a`` (eq. (15)).
-For the plant to honour that the lost share is a function of position only, the drive is
-not a Coulomb-saturated wheel torque: it is a traction controller that, every physics step,
+The controller's model is the kinematic bicycle (eqs. (13)-(15)): no lateral slip at either
+axle, the reference point's velocity at the slip angle ``beta(delta)`` to the heading, and
+``v' = (1 - g(X, Y)) a``. The bicycle turns its velocity the instant ``delta`` changes and
+keeps its speed while doing so; a car with mass and finite tyre grip slides instead
+(the tyres-and-servo car of the previous revision departed by up to 2.8 m per 0.5 s step,
+:mod:`safemm.plants.mismatch`). This plant realises the bicycle physically:
 
-1. reads the friction ``mu`` of the road patch under the reference point (the patch geom
-   found from the scene's ``ice_grid`` description, its friction read from the model, so
-   editing ``model.geom_friction`` changes the physics and the truth together),
-2. computes the car's effective mass ``M_eff = qdot' M qdot`` along the no-slip motion of
-   the current steering angle (``qdot`` the joint velocities of unit speed ``v``: chassis
-   translation along ``psi + beta``, yaw rate ``sin(beta) / l_r`` (eq. (13)), rolling wheels),
-3. sets the force of each wheel's drive, along the wheel's heading, to
-   ``F_i = s_i a (mu / mu_dry) M_eff / k_i`` with ``k_i`` the wheel's speed per unit ``v`` and
-   ``s_i`` its static load share (0.3 per front wheel, 0.2 per rear wheel: ``l_r / L``
-   and ``l_f / L`` split over two wheels).
+1. the tyre forces in the road plane are stiff velocity servos at the four wheel hubs
+   (``hub_x_*``, ``hub_y_*``: force ``kv (target - hub velocity)`` along the chassis axes,
+   integrated implicitly by ``implicitfast``). Their targets are the hubs' velocities of the
+   rigid no-slip motion of the commanded steering angle at the speed ``v_ref``: the lateral
+   part is the no-slip constraint of both axles (infinite cornering stiffness, our
+   modelling choice: the model assumes no lateral slip), the longitudinal part is the
+   traction controller;
+2. ``v_ref`` is the bicycle's speed, ``v_ref' = (1 - g) a`` with ``g = 1 - mu / mu_dry`` of the
+   road patch under the reference point (eq. (15)): every physics step the plant reads the
+   patch's friction from the model (``ice_grid`` locates it), so editing
+   ``model.geom_friction`` changes the physics and the truth together, and the lost share
+   depends on position only;
+3. the front wheels are steered by deadbeat position servos (about one physics step); the
+   four tyres roll on the road patches and carry the car's weight.
 
-The drive's power is then ``sum_i F_i k_i v = (1 - g) a M_eff v``, so on the no-slip motion
-``v' = (1 - g) a`` exactly; tyre contacts (elliptic cones, patch friction) supply the
-lateral grip, so the heading and lateral motion follow the bicycle only as well as the
-tyres hold and the steering servos track. That mismatch is measured, not assumed
-(:mod:`safemm.plants.mismatch`).
+Nothing is placed: the state evolves by MuJoCo's integration of these forces, contacts and
+joints. The remaining mismatch (first-order position integration, the servos' residual of
+1.3 % per physics step) is measured by :mod:`safemm.plants.mismatch`.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +53,8 @@ WHEELS = ("fl", "fr", "rl", "rr")
 """Wheel suffixes: front left, front right, rear left, rear right."""
 
 LOAD_SHARE = {"fl": 0.3, "fr": 0.3, "rl": 0.2, "rr": 0.2}
-"""Static load share of each wheel, ``l_r / L`` front and ``l_f / L`` rear, halved."""
+"""Static load share of each wheel, ``l_r / L`` front and ``l_f / L`` rear, halved (used by
+:func:`safemm.plants.mismatch.footprint_mix_error`)."""
 
 SETTLE_S = 0.3
 """Duration of the settling run that finds the resting heave at construction (s)."""
@@ -77,12 +84,13 @@ class CarPlant:
     it moves forward along the heading). The system is the kinematic bicycle with
     ``a_max = 6`` m/s^2 (time rescaled by ``k = 10``).
 
-    The observation after a step is ``g = 1 - v' / a`` with ``v'`` the acceleration over
-    the last ``obs_window`` seconds of the step (see :mod:`safemm.plants.mismatch` for the
-    choice), at ``z = (X, Y)`` of the step end. There is none when ``|a| < 1e-3 a_max``,
-    when a tyre slides sideways faster than ``slip_tol`` or when the drive is still
-    recovering speed (correction above ``track_tol |a|``) in the window: a sliding car's
-    acceleration is not the lost share.
+    The observation after a step is ``g = 1 - v' / a`` with ``v'`` the measured acceleration
+    over the last ``obs_window`` seconds of the step, at ``z`` the mean of the reference
+    point's positions ``(X, Y)`` at the starts of the window's physics steps (where the
+    traction law read the patch; within ``|v| dt`` of the step end for the default window
+    of one physics step). There is none when ``|a| < 1e-3 a_max``, when a tyre slides sideways faster than
+    ``slip_tol`` or when the speed's tracking error changes the measured acceleration by
+    more than ``track_tol |a|`` in the window.
 
     Parameters
     ----------
@@ -91,24 +99,22 @@ class CarPlant:
     scene : str or Path
         MJCF scene (a name inside ``models/`` or a path).
     physics_dt : float, optional
-        Physics time step (s); the scene's ``timestep`` (1 ms) when None.
+        Physics time step (s); the scene's ``timestep`` (1 ms) when None. The steering
+        servos' ``kp`` is set to ``kv / physics_dt`` (deadbeat at any step).
     render_size : tuple of int
         ``(width, height)`` of :meth:`render` frames.
-    obs_window : float
+    obs_window : float, optional
         Length of the window at the step end over which ``v'`` is measured (s); a whole
-        number of physics steps, at most ``h``.
-    speed_gain : float
-        Gain of the drive's speed tracking (1/s): the drive adds
-        ``speed_gain (v_ref - v)`` (saturated at ``a_max``) to the acceleration it delivers,
-        ``v_ref`` the bicycle's speed ``v(t0) + int (1 - g) a`` of eq. (15) since the step
-        start. It recovers the speed lost when a steering change redirects the chassis
-        (the bicycle redirects its velocity instantly, a car with mass cannot).
+        number of physics steps, at most ``h``; one physics step when None. With the
+        servos' residual of 0.16 % per physics step no averaging is needed, and a longer
+        window mixes the patches the car crosses in it (up to 0.03 apart).
     slip_tol : float
         Largest lateral tyre slip speed (m/s) in the observation window for which the
         observation is kept; a sliding car's acceleration is not the lost share.
     track_tol : float
-        Largest speed-tracking correction, relative to ``|a|``, in the observation window
-        for which the observation is kept.
+        Largest change of the speed's tracking error ``v - v_ref`` over the observation
+        window, divided by the window and ``|a|`` (1), for which the observation is kept:
+        it bounds the error it adds to the observed ``g``.
     """
 
     def __init__(
@@ -118,8 +124,7 @@ class CarPlant:
         scene: str | Path = "scene_icy_road.xml",
         physics_dt: float | None = None,
         render_size: tuple[int, int] = (480, 360),
-        obs_window: float = 0.02,
-        speed_gain: float = 20.0,
+        obs_window: float | None = None,
         slip_tol: float = 0.02,
         track_tol: float = 0.005,
     ) -> None:
@@ -132,15 +137,29 @@ class CarPlant:
         self.dt = float(self.model.opt.timestep)
         self.h = float(h)
         self.substeps = steps_per_control(self.h, self.dt)
+        if obs_window is None:
+            obs_window = self.dt
         if not (0 < obs_window <= self.h):
             raise ValueError(f"obs_window must be in (0, h={self.h}], got {obs_window!r}")
         self.obs_steps = steps_per_control(obs_window, self.dt)
+        for name, value in (("slip_tol", slip_tol), ("track_tol", track_tol)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        self.slip_tol, self.track_tol = float(slip_tol), float(track_tol)
         m = self.model
         self._q = {j: joint_address(m, j, scene) for j in ("X", "Y", "heave", "psi")}
         self._steer = {w: joint_address(m, f"steer_{w}", scene) for w in ("fl", "fr")}
         self._spin = {w: joint_address(m, f"spin_{w}", scene) for w in WHEELS}
         self._steer_act = {w: actuator_id(m, f"steer_{w}", scene) for w in ("fl", "fr")}
-        self._drive_act = {w: actuator_id(m, f"drive_{w}", scene) for w in WHEELS}
+        # velocity servos whose targets scale with v_ref: hubs (x, y per wheel), then spins
+        self._servo_act = np.array(
+            [actuator_id(m, f"hub_{axis}_{w}", scene) for w in WHEELS for axis in "xy"]
+            + [actuator_id(m, f"spin_{w}", scene) for w in WHEELS]
+        )
+        for i in self._steer_act.values():
+            # deadbeat steering: kp = kv / dt (the kv part is implicit, eq. of the XML)
+            kp = -m.actuator_biasprm[i, 2] / self.dt
+            m.actuator_gainprm[i, 0], m.actuator_biasprm[i, 1] = kp, -kp
         # wheel geometry from the model (chassis frame)
         self._wheel_xy = {}
         for w in WHEELS:
@@ -151,16 +170,10 @@ class CarPlant:
         self.wheelbase = p.l_f + p.l_r
         self._read_grid()
         self.data = mujoco.MjData(m)
-        self._unit_qvel = np.zeros(m.nv)
-        self._mq = np.zeros(m.nv)
         self._renderer = FrameRenderer(m, "track", render_size)
         self._a = 0.0
         self._v_ref = 0.0
-        self.slip_tol, self.track_tol = float(slip_tol), float(track_tol)
-        self._correction = 0.0
-        self.speed_gain = float(speed_gain)
-        if not (np.isfinite(self.speed_gain) and self.speed_gain >= 0):
-            raise ValueError(f"speed_gain must be >= 0 (1/s), got {speed_gain!r}")
+        self._unit_servo = np.zeros(len(self._servo_act))
         self.rest_heave = self._settle()
         self.state = np.zeros(self.system.n)
         self.reset(np.zeros(self.system.n))
@@ -209,18 +222,26 @@ class CarPlant:
         mu = np.where(ids >= 0, self.model.geom_friction[np.maximum(ids, 0), 0], self.mu_dry)
         return (1.0 - mu / self.mu_dry)[..., None]
 
+    def _share_at(self, x: float, y: float) -> float:
+        """``1 - g = mu / mu_dry`` of the patch under ``(x, y)``; scalar fast path of
+        :meth:`truth` for the physics loop."""
+        x0, y0, s, nx, ny = self.grid
+        i, j = math.floor((x - x0) / s), math.floor((y - y0) / s)
+        if 0 <= i < nx and 0 <= j < ny:
+            return float(self.model.geom_friction[self._patch_ids[i, j], 0]) / self.mu_dry
+        return 1.0
+
     def observe_at(self, z) -> np.ndarray:
         """What a measurement at ``z`` (2,) gives (1,): the patch's lost share."""
         return self.truth(np.asarray(z, float).reshape(2)).reshape(1)
 
     # -- kinematics ------------------------------------------------------------------------
-    def _steering(self) -> tuple[float, dict[str, float]]:
-        """Bicycle angle implied by the two front wheels and each wheel's angle."""
+    def _steering(self) -> dict[str, float]:
+        """Each wheel's measured steering angle (rad)."""
         q = self.data.qpos
         angles = {w: float(q[self._steer[w][0]]) for w in ("fl", "fr")}
-        est = [_inverse_ackermann(angles[w], self._wheel_xy[w][1], self.wheelbase) for w in angles]
         angles.update(rl=0.0, rr=0.0)
-        return 0.5 * (est[0] + est[1]), angles
+        return angles
 
     def _read(self) -> np.ndarray:
         q, v = self.data.qpos, self.data.qvel
@@ -231,31 +252,43 @@ class CarPlant:
         sign = 1.0 if vx * np.cos(psi) + vy * np.sin(psi) >= 0 else -1.0
         return np.array([q[qx], q[qy], psi, sign * speed])
 
-    def _no_slip_qvel(self, psi: float, delta: float, angles: dict[str, float], v: float = 1.0):
-        """Joint velocities of the rigid no-slip motion at speed ``v``, and each wheel's
-        speed per unit ``v`` along its heading (eq. (13))."""
+    def _servo_targets(self, delta: float) -> np.ndarray:
+        """Targets per unit speed of the velocity servos (``self._servo_act`` order) for the
+        rigid no-slip motion of steering ``delta``: the reference point moves at ``beta``
+        to the heading, the yaw rate is ``sin(beta) / l_r`` (eqs. (13)-(14)). First the
+        chassis-frame hub velocities ``(x, y)`` per wheel, then the wheels' spin rates
+        (their hub speed along the Ackermann heading over the radius) (12,)."""
         beta = float(self.system.slip(delta))
         r = np.sin(beta) / self.system.params.l_r
-        qd = self._unit_qvel
-        qd[:] = 0.0
-        qd[self._q["X"][1]] = np.cos(psi + beta)
-        qd[self._q["Y"][1]] = np.sin(psi + beta)
-        qd[self._q["psi"][1]] = r
-        k = {}
+        hubs, spins = [], []
         for w in WHEELS:
             x, y = self._wheel_xy[w]
             vel = np.array([np.cos(beta) - r * y, np.sin(beta) + r * x])
-            k[w] = float(vel @ np.array([np.cos(angles[w]), np.sin(angles[w])]))
-            qd[self._spin[w][1]] = k[w] / self._radius
-        return qd * v, k
+            angle = ackermann(delta, y, self.wheelbase) if w in ("fl", "fr") else 0.0
+            hubs += list(vel)
+            spins.append(float(vel @ np.array([np.cos(angle), np.sin(angle)])) / self._radius)
+        return np.array(hubs + spins)
+
+    def _no_slip_qvel(self, psi: float, delta: float, v: float) -> np.ndarray:
+        """Joint velocities of the rigid no-slip motion of steering ``delta`` at speed ``v``
+        with the wheels rolling (eq. (13))."""
+        beta = float(self.system.slip(delta))
+        qd = np.zeros(self.model.nv)
+        qd[self._q["X"][1]] = v * np.cos(psi + beta)
+        qd[self._q["Y"][1]] = v * np.sin(psi + beta)
+        qd[self._q["psi"][1]] = v * np.sin(beta) / self.system.params.l_r
+        spins = self._servo_targets(delta)[2 * len(WHEELS) :]
+        for k, w in enumerate(WHEELS):
+            qd[self._spin[w][1]] = v * spins[k]
+        return qd
 
     def _tyre_slip(self) -> float:
         """Largest lateral slip speed of a tyre, ``|v_i . n_i|`` with ``n_i`` normal to the
-        wheel's heading in the road plane (m/s)."""
+        wheel's measured heading in the road plane (m/s)."""
         v = self.data.qvel
         psi = float(self.data.qpos[self._q["psi"][0]])
         vx, vy, r = v[self._q["X"][1]], v[self._q["Y"][1]], v[self._q["psi"][1]]
-        _, angles = self._steering()
+        angles = self._steering()
         c, s = np.cos(psi), np.sin(psi)
         worst = 0.0
         for w in WHEELS:
@@ -266,23 +299,14 @@ class CarPlant:
             worst = max(worst, abs(-np.sin(heading) * wx + np.cos(heading) * wy))
         return worst
 
-    def _set_drive(self) -> None:
-        """Drive forces of the traction controller for the current state (module doc)."""
-        mujoco = _mujoco()
-        x = self._read()
-        delta, angles = self._steering()
-        qd, k = self._no_slip_qvel(x[2], delta, angles)
-        mujoco.mj_mulM(self.model, self.data, self._mq, qd)
-        m_eff = float(qd @ self._mq)
-        share = 1.0 - float(self.truth(x[:2])[0])
-        a_max = self.system.params.a_max
-        correction = np.clip(self.speed_gain * (self._v_ref - x[3]), -a_max, a_max)
-        self._correction = float(correction)
-        accel = self._a * share + correction
-        for w in WHEELS:
-            self.data.ctrl[self._drive_act[w]] = LOAD_SHARE[w] * accel * m_eff / k[w]
-        # the speed the bicycle would reach, eq. (15), integrated with the physics step
+    def _set_tyres(self) -> None:
+        """Hub velocity targets for the coming physics step: the no-slip motion at the
+        bicycle's speed at the step's end, ``v_ref + (1 - g(X, Y)) a dt`` (eq. (15)), with
+        ``g`` of the patch under the reference point now."""
+        q = self.data.qpos
+        share = self._share_at(float(q[self._q["X"][0]]), float(q[self._q["Y"][0]]))
         self._v_ref += self._a * share * self.dt
+        self.data.ctrl[self._servo_act] = self._v_ref * self._unit_servo
 
     # -- simulation ------------------------------------------------------------------------
     def _settle(self) -> float:
@@ -301,10 +325,10 @@ class CarPlant:
         q = self.data.qpos
         q[self._q["X"][0]], q[self._q["Y"][0]] = x0[0], x0[1]
         q[self._q["psi"][0]], q[self._q["heave"][0]] = x0[2], self.rest_heave
-        angles = dict.fromkeys(WHEELS, 0.0)
-        qd, _ = self._no_slip_qvel(x0[2], 0.0, angles, v=x0[3])
-        self.data.qvel[:] = qd
-        self._a = 0.0
+        self.data.qvel[:] = self._no_slip_qvel(x0[2], 0.0, x0[3])
+        self._a, self._v_ref = 0.0, float(x0[3])
+        self._unit_servo = self._servo_targets(0.0)
+        self.data.ctrl[self._servo_act] = self._v_ref * self._unit_servo
         mujoco.mj_forward(self.model, self.data)
         self.state = self._read()
         return self.state.copy()
@@ -315,6 +339,7 @@ class CarPlant:
         u = check_input(self.system, u)
         self._a = float(u[0])
         self._v_ref = float(self._read()[3])
+        self._unit_servo = self._servo_targets(float(u[1]))
         for w in ("fl", "fr"):
             self.data.ctrl[self._steer_act[w]] = ackermann(
                 u[1], self._wheel_xy[w][1], self.wheelbase
@@ -322,22 +347,26 @@ class CarPlant:
         path = np.empty((self.substeps + 1, self.system.n))
         path[0] = self._read()
         gripped = True
+        track = np.empty(self.obs_steps + 1)
+        window_start = self.substeps - self.obs_steps
         for k in range(self.substeps):
-            self._set_drive()
-            if k >= self.substeps - self.obs_steps:
-                # the observation window: tyres gripping and the speed tracked
-                tracked = abs(self._correction) <= self.track_tol * abs(self._a)
-                gripped = gripped and tracked and self._tyre_slip() <= self.slip_tol
+            self._set_tyres()
             mujoco.mj_step(self.model, self.data)
             path[k + 1] = self._read()
+            if k + 1 >= window_start:
+                # the observation window: tyres gripping and the speed tracked
+                track[k + 1 - window_start] = path[k + 1, 3] - self._v_ref
+                gripped = gripped and self._tyre_slip() <= self.slip_tol
         x = path[-1].copy()
         self.state = x
         t = self.dt * np.arange(self.substeps + 1)
         z_obs, w_obs = None, None
-        gripped = gripped and self._tyre_slip() <= self.slip_tol
-        if gripped and abs(self._a) >= 1e-3 * self.system.params.a_max:
+        drift = abs(track[-1] - track[0]) / (self.obs_steps * self.dt)
+        tracked = drift <= self.track_tol * abs(self._a)
+        if gripped and tracked and abs(self._a) >= 1e-3 * self.system.params.a_max:
             vdot = (path[-1, 3] - path[-1 - self.obs_steps, 3]) / (self.obs_steps * self.dt)
-            z_obs, w_obs = x[:2].copy(), np.array([1.0 - vdot / self._a])
+            z_obs = path[-1 - self.obs_steps : -1, :2].mean(axis=0)
+            w_obs = np.array([1.0 - vdot / self._a])
         return StepOutcome(x=x.copy(), path=path, path_t=t, z_obs=z_obs, w_obs=w_obs)
 
     @property

@@ -5,10 +5,18 @@ Run ``python -m safemm.plants.icy_road`` to rewrite the scene after changing the
 ``tests/test_models.py`` checks that the committed file matches this generator.
 
 Each patch is a box whose top face is the road surface ``z = 0``; adjacent patches share
-edges and never overlap (overlaps would leak the dry friction, notes section 5). A patch's
-friction is ``mu = mu_dry (1 - g(c))`` with ``c`` its centre and ``g =`` :func:`reference_ice`,
-and its ``priority`` is above the tyres' so the patch alone sets the contact friction.
-Beyond the patch grid four dry shoulder boxes carry the road to +-50 m.
+edges and never overlap. A patch's friction is ``mu = mu_dry (1 - g(c))`` with ``c`` its
+centre and ``g =`` :func:`reference_ice`: the patches are the road's friction map, read by
+:class:`safemm.plants.CarPlant`'s traction law (so editing ``model.geom_friction`` changes
+the physics and the truth together). They do not collide: the tyres roll on one
+frictionless plane ``road`` at ``z = 0`` that carries the car's weight, while the tyre
+forces in the road plane are the plant's hub servos. Two measured reasons: a tyre crossing
+from one patch box to the next touches the next box's edge, whose tilted normal kicked the
+car off the road at 5 m/s (32 kN, 2.5 times its weight, in one physics step); and stiff
+servos mixed with frictional contacts make the contact solver answer the servos' explicit
+force with normal forces that lift the car (1.8e8 N after a steering swing at 5 m/s).
+Beyond the patch grid four dry shoulder boxes (visual, friction ``mu_dry``) show the road
+to +-50 m.
 """
 
 from __future__ import annotations
@@ -70,8 +78,8 @@ HEADER = """<mujoco model="car on an icy road">
 
   <default>
     <default class="road">
-      <geom type="box" contype="0" conaffinity="1" condim="3" priority="1"
-        solref="0.004 1" solimp="0.95 0.99 0.001"/>
+      <!-- friction map, visual: the tyres collide with the plane "road" only -->
+      <geom type="box" contype="0" conaffinity="0" group="0"/>
     </default>
     <default class="marker">
       <geom type="box" contype="0" conaffinity="0" group="1"/>
@@ -85,6 +93,9 @@ HEADER = """<mujoco model="car on an icy road">
 
   <worldbody>
     <light name="sun" pos="2 0 30" dir="0 0 -1" directional="true"/>
+    <!-- the collision surface: one frictionless plane (hidden group 3) -->
+    <geom name="road" type="plane" size="50 50 0.1" contype="0" conaffinity="1" condim="1"
+      priority="1" solref="0.004 1" solimp="0.95 0.99 0.001" group="3" rgba="0.3 0.3 0.32 1"/>
 """
 
 MARKERS = """    <!-- unsafe boxes (X, Y): [0.5, 2] x [2, 3.5]; [0.5, 2] x [-3.5, -2]; [3, 4.5] x [-1, 1];

@@ -10,7 +10,7 @@ speed stays within +-5 m/s. For every 0.5 s step the bicycle ODE (the same groun
 :meth:`CarPlant.truth`) is restarted from the car's state at the step start and the
 per-state deviation, the maximum over the step's physics-step grid, is recorded. The
 report groups the worst deviation by the largest speed during the step and gives the
-error of three candidate observations of ``g`` against the truth at the step end.
+error of the plant's observation of ``g`` and of candidate windows against the truth.
 """
 
 from __future__ import annotations
@@ -52,10 +52,13 @@ class StepDeviation:
     delta_jump: float
     """``|delta - delta_previous|`` at the step start (rad)."""
     obs_err: dict
-    """Error of candidate observations of ``g`` against the truth at the step end:
-    ``"last_step"`` (1 physics step), ``"window"`` (the plant's window), ``"whole_step"``
-    (average over the step); NaN when the plant gave no observation (``|a|`` too small,
-    a tyre sliding or the speed not tracked)."""
+    """Error of observations of ``g`` against the truth: ``"plant"`` the plant's own
+    ``w_obs - truth(z_obs)``; the candidates ``"last_step"`` (1 physics step), ``"20ms"``
+    (20 ms) and ``"whole_step"`` (average over the step), each against the truth at the
+    mean of the positions where the plant read the patch in its window (the starts of
+    its physics steps); ``"step_end"`` the last-step candidate against the truth at the
+    step end. NaN when the plant gave no observation (``|a|`` too small, a tyre sliding or
+    the speed not tracked)."""
 
 
 def random_manoeuvre(rng: np.random.Generator, plant: CarPlant, steps: int = 4):
@@ -90,14 +93,19 @@ def step_deviations(plant: CarPlant, x0, controls) -> list[StepDeviation]:
         dev = np.abs(res.path - ref.path).max(axis=0)
         a, x = u[0], res.x
         errs = {}
-        g_true = float(plant.truth(x[:2])[0])
         dt = plant.dt
-        for name, k in (("last_step", 1), ("window", plant.obs_steps), ("whole_step", plant.substeps)):
-            if res.w_obs is None:
-                errs[name] = np.nan
-            else:
+        k20 = min(plant.substeps, max(1, round(0.02 / dt)))
+        candidates = (("last_step", 1), ("20ms", k20), ("whole_step", plant.substeps))
+        if res.w_obs is None:
+            errs = dict.fromkeys(["plant", "step_end"] + [c for c, _ in candidates], np.nan)
+        else:
+            errs["plant"] = float(res.w_obs[0] - plant.truth(res.z_obs)[0])
+            for name, k in candidates:
                 vdot = (res.path[-1, 3] - res.path[-1 - k, 3]) / (k * dt)
-                errs[name] = 1.0 - vdot / a - g_true
+                z = res.path[-1 - k : -1, :2].mean(axis=0)
+                errs[name] = 1.0 - vdot / a - float(plant.truth(z)[0])
+            vdot = (res.path[-1, 3] - res.path[-2, 3]) / dt
+            errs["step_end"] = 1.0 - vdot / a - float(plant.truth(x[:2])[0])
         out.append(
             StepDeviation(dev, float(np.abs(res.path[:, 3]).max()), u, abs(u[1] - previous), errs)
         )
@@ -122,10 +130,10 @@ def summarise(records: list[StepDeviation]) -> str:
                     f"{hi:>9.1f} {jump:>9.2f} {len(sel):>6d} {w[0]:>9.4f} {w[1]:>9.4f} "
                     f"{w[2]:>10.4f} {w[3]:>9.4f}"
                 )
-    n_obs = sum(np.isfinite(r.obs_err["window"]) for r in records)
+    n_obs = sum(np.isfinite(r.obs_err["plant"]) for r in records)
     lines.append(f"observations kept: {n_obs} of {len(records)} steps")
-    lines.append("observation error g_obs - g_truth(step end): name, median |err|, 95 %, max")
-    for name in ("last_step", "window", "whole_step"):
+    lines.append("observation error g_obs - g_truth(z): name, median |err|, 95 %, max")
+    for name in ("plant", "last_step", "20ms", "whole_step", "step_end"):
         e = np.abs([r.obs_err[name] for r in records])
         e = e[np.isfinite(e)]
         if e.size == 0:
