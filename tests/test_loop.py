@@ -102,13 +102,14 @@ def test_controller_starts_from_all_safety_actions():
     assert isinstance(ep.controller, SafeController)
 
 
-def test_mujoco_quadrotor_reaches_the_goal_safely():
-    scn = load_scenario("quad")
-    s = run_scenario(scn, steps=60, progress=False, frames=False)
-    print(f"\nquad (mujoco): {s}")
+@pytest.mark.parametrize("name, budget", [("quad", 60), ("car", 30)])
+def test_mujoco_scenarios_reach_the_goal_safely(name, budget):
+    scn = load_scenario(name)
+    s = run_scenario(scn, steps=budget, progress=False, frames=False)
+    print(f"\n{name} (mujoco): {s}")
     assert s["plant"] == "mujoco"
     assert s["reached_goal"] and s["unsafe_entries"] == 0
-    assert s["containment"]["violations"] == 0
+    assert s["containment"]["violations"] == 0 and s["containment"]["checked"] > 0
     assert s["modes"]["explore"] >= 1
 
 
