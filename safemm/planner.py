@@ -303,7 +303,7 @@ class Planner:
             0.5 * (self._ulo + self._uhi), (d, m)
         ).copy()
         std = np.broadcast_to(0.35 * self._uw, (d, m)).copy()
-        best = (np.inf, np.inf, None, -1)  # (violation, cost, inputs, index)
+        best = (np.inf, np.inf, None)  # (violation, cost, inputs)
         best_tube = None
         extra = [s for s in (seeds or []) if s is not None]
         if warm is not None:
@@ -311,6 +311,7 @@ class Planner:
         evaluated = 0
         it = 0
         rounds = [(cfg.candidates, cfg.iterations, cfg.give_up_after)]
+        polished = False
         while rounds:
             n_cand, n_iter, give_up = rounds.pop(0)
             found_at = None
@@ -329,7 +330,7 @@ class Planner:
                 order = np.lexsort((cost, viol))
                 i = order[0]
                 if (viol[i], cost[i]) < best[:2]:
-                    best = (viol[i], cost[i], batch[i].copy(), i)
+                    best = (viol[i], cost[i], batch[i].copy())
                     best_tube = tube.select(i)
                 if best[0] <= 0 and found_at is None:
                     found_at = r_it
@@ -344,8 +345,9 @@ class Planner:
                 std = np.maximum(
                     cfg.smoothing * std + (1 - cfg.smoothing) * new_std, cfg.min_std * self._uw
                 )
-            if 0.0 < best[0] < cfg.polish_violation and len(rounds) == 0 and n_cand != cfg.polish_candidates:
+            if 0.0 < best[0] < cfg.polish_violation and not polished:
                 # close to feasible: one larger round centred on the best sequence so far
+                polished = True
                 mean = best[2].copy()
                 std = np.maximum(0.1 * self._uw, cfg.min_std * self._uw) * np.ones_like(mean)
                 rounds.append((cfg.polish_candidates, cfg.polish_iterations, cfg.polish_iterations))
