@@ -6,7 +6,8 @@ The quadrotor's tube over its horizon (5 steps x 8 sub-steps) and the car's (4 x
 sequence and 1024 at once, certified integrator on the certified GP bound (cell tables),
 numpy implementation vs the compiled (numba) twin with 1 and 2 threads, and the paper's
 RK4 (numpy) for reference. Prints medians and the ratio to the numpy certified baseline
-measured in the same run.
+measured in the same run. Then the tightness: median final-box width of the certified
+tube with 0, 1 and 3 enclosure contractions, relative to the (unsound) RK4 tube.
 """
 
 import argparse
@@ -14,6 +15,8 @@ import time
 
 import numba
 import numpy as np
+
+import safemm.reach as reach
 from threadpoolctl import threadpool_limits
 
 from safemm import Box
@@ -77,6 +80,22 @@ def main() -> None:
             rows.append(("numpy rk4 (paper)", _time(run("numpy", "rk4"), max(2, args.repeats // 2))))
             for label, t in rows:
                 print(f"{system.name:<10} {n:>5} {label:<22} {t / n * 1e6:>12.1f} {base / t:>8.1f}")
+    print(f"\n{'system':<10} {'contractions':>12} {'width / rk4 width (median over states)':>40}")
+    for name in ("quad_paper", "car_paper"):
+        scn, system, table, U = _setup(name)
+        u = U[:256]
+        x0 = Box.point(scn.x0)
+        rk4 = reach_tube(system, table, x0, u, scn.h, scn.substeps, "rk4")
+        w_rk4 = rk4.hi[:, -1] - rk4.lo[:, -1]
+        default = reach.CONTRACTIONS
+        for c in (0, 1, 3):
+            reach.CONTRACTIONS = c
+            t = reach_tube(system, table, x0, u, scn.h, scn.substeps, backend="compiled")
+            w = t.hi[:, -1] - t.lo[:, -1]
+            rel = np.where(w_rk4 > 1e-9, w / np.where(w_rk4 > 1e-9, w_rk4, 1.0), np.nan)
+            ratio = np.nanmedian(rel[t.certified], axis=0)
+            print(f"{system.name:<10} {c:>12} {np.array2string(ratio, precision=2):>40}")
+        reach.CONTRACTIONS = default
 
 
 if __name__ == "__main__":

@@ -66,8 +66,10 @@ GUESS_PAD = 0.5
 this share of its width on each side (generous, so that it usually verifies at once)."""
 CONTRACTIONS = 1
 """Contractions after verification (each re-evaluates the slopes on the verified
-candidate, which is inside the enclosure; measured: one brings the end boxes within 2 %
-of the fixed point, 25 % tighter than none, benchmarks/bench_reach.py)."""
+candidate, which lies inside the enclosure, so it verifies again). Measured by
+``benchmarks/bench_reach.py`` (final box width over the RK4 tube's, median): quadrotor
+7.6 / 2.85 / 2.82 in z with 0 / 1 / 3 contractions, car 3.3 / 1.27 / 1.25 in X: one
+contraction gets within 2 % of three."""
 
 
 class DisturbanceBound(Protocol):
