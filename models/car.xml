@@ -13,7 +13,7 @@
        v' = (1 - g(X, Y)) a with g read from the road patch under the reference point. -->
   <compiler angle="radian"/>
 
-  <option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <option timestep="0.001" integrator="implicitfast"/>
 
   <default>
     <default class="car">

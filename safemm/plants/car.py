@@ -70,12 +70,6 @@ def ackermann(delta, wheel_y, wheelbase):
     return np.arctan2(wheelbase * t, wheelbase - wheel_y * t)
 
 
-def _inverse_ackermann(delta_i, wheel_y, wheelbase):
-    """Bicycle angle that yields wheel angle ``delta_i`` at offset ``wheel_y``."""
-    t = np.tan(delta_i)
-    return np.arctan2(wheelbase * t, wheelbase + wheel_y * t)
-
-
 class CarPlant:
     """MuJoCo car (``models/scene_icy_road.xml``), state ``(X, Y, psi, v)``.
 
