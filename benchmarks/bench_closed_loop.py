@@ -16,7 +16,6 @@ import argparse
 import dataclasses
 import json
 
-import numba
 import numpy as np
 from threadpoolctl import threadpool_limits
 
@@ -24,9 +23,10 @@ from safemm.loop import run_scenario
 from safemm.scenario import load_scenario
 
 
-def _episode(scn, steps=None):
+def _episode(scn, threads, steps=None):
     recs = []
-    summary = run_scenario(scn, steps=steps, progress=False, on_step=recs.append)
+    summary = run_scenario(scn, steps=steps, progress=False, on_step=recs.append,
+                           threads=threads)
     solve = [r.solve_time_s for r in recs if r.solver_status != "committed"]
     return summary, recs, np.array(solve)
 
@@ -35,19 +35,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", nargs="+", default=["car_paper", "quad_paper", "car", "quad"])
     ap.add_argument("--reference-steps", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=2, help="numba threads of the rollout")
+    ap.add_argument("--threads", type=int, default=1, help="numba threads of the rollout")
     ap.add_argument("--json", help="write the table as JSON")
     args = ap.parse_args()
-    numba.set_num_threads(args.threads)
     rows = []
     hdr = (f"{'scenario':<11} {'h (ms)':>7} {'steps':>5} {'goal':>5} {'median':>8} {'p95':>8} "
            f"{'max':>8} {'<h/2':>5} {'<h':>4} {'ref/step':>9} {'ratio':>7}")
     print(hdr)
     for name in args.scenarios:
         scn = load_scenario(name)
-        summary, recs, solve = _episode(scn)
+        summary, recs, solve = _episode(scn, args.threads)
         ref = dataclasses.replace(scn, gp=dataclasses.replace(scn.gp, bound="reference"))
-        _, rrecs, rsolve = _episode(ref, steps=args.reference_steps)
+        _, rrecs, rsolve = _episode(ref, args.threads, steps=args.reference_steps)
         k = min(len(rsolve), len(solve))
         ratio = float(np.median(rsolve[:k]) / np.median(solve[:k])) if k else float("nan")
         h_ms = scn.h * 1e3

@@ -35,6 +35,8 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="override the planner's seed")
     p.add_argument("--summary-json", metavar="PATH", help="write the run's summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=int, default=1,
+                   help="threads of the compiled rollout (default 1, by measurement)")
     add_logging_args(p)
 
 
@@ -134,6 +136,7 @@ def run_command(args: argparse.Namespace) -> int:
                 frames=args.frames and scn.plant == "mujoco",
                 progress=not args.no_progress,
                 on_step=keep,
+                threads=args.threads,
             )
     except KeyboardInterrupt:
         interrupted = True

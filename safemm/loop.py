@@ -329,6 +329,7 @@ def run_scenario(
     frames: bool = False,
     progress: bool = True,
     on_step: Callable[[StepRecord], None] | None = None,
+    threads: int = 1,
 ) -> dict:
     """Run Algorithm 1 on a scenario until the goal box is reached or the step limit.
 
@@ -348,6 +349,11 @@ def run_scenario(
         Show a progress bar on a terminal.
     on_step : callable, optional
         Called with every :class:`StepRecord`.
+    threads : int
+        Threads of the compiled rollout during the run (restored afterwards). One is the
+        default by measurement: at the loop's batch sizes (a few hundred sequences) the
+        second thread gains little, and the parallel layer made the first episode of a
+        process two to three times slower (``benchmarks/bench_closed_loop.py``).
 
     On Ctrl-C or an exception the loggers are still closed with the summary so far
     (``summary["interrupted"] = True``), then the exception propagates.
@@ -357,6 +363,19 @@ def run_scenario(
     dict
         The run's summary (see the README's ``--summary-json``).
     """
+    import numba
+
+    if int(threads) < 1:
+        raise ValueError(f"threads must be positive, got {threads!r}")
+    threads_before = numba.get_num_threads()
+    numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
+    try:
+        return _run(scn, loggers, steps, plant, frames, progress, on_step)
+    finally:
+        numba.set_num_threads(threads_before)
+
+
+def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
     ep = build_episode(scn, plant=plant)
     bound = _bound_for(ep)
     # Load (or compile) the rollout kernels now, so that the first step's planning time

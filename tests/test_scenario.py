@@ -387,7 +387,7 @@ CASES = [
     ("car_paper", [("explore_dims = [0, 1]", "explore_dims = [0, 4]")], ["cost.explore_dims", "[4]"]),
     ("quad_paper", [("altitude_index = 2", "altitude_index = 6")], ["cost.altitude_index = 6"]),
     ("quad_paper", [("altitude_index = 2", "explore_dims = [0, 2]")], ["cost.explore_dims", "only used by explore = 'info'"]),
-    ("car_paper", [('integrator = "certified"', "elite = 600")], ["planner.elite = 600 exceeds planner.candidates = 256"]),
+    ("car", [('integrator = "certified"', "elite = 600")], ["planner.elite = 600 exceeds planner.candidates = 256"]),
     ("car_paper", [('integrator = "certified"', "residual = [0.0, 0.1]")], ["planner.residual has 2 components"]),
     ("car_paper", [('integrator = "certified"', "residual = [0.0, -0.1, 0.0, 0.0]")], ["planner.residual must be non-negative", "[1]"]),
     # plant, truth, scene
