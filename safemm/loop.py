@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -405,7 +406,19 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
         while not reached and k < limit:
             t_step = time.perf_counter()
             dec = ctl.step(x, bound, sd_fn)
-            rec = _execute(ep, k, x, dec, bound, t_step, frames)
+            rec = _execute(ep, k, x, dec, bound, t_step)
+            if frames:
+                try:
+                    rec = dataclasses.replace(rec, frame=ep.plant.render())
+                except Exception as exc:  # no offscreen GL: keep running without frames
+                    frames = False
+                    warnings.warn(
+                        f"camera frames disabled: the plant could not render ({exc}); "
+                        "install EGL (apt-get install libegl1 libgl1 libegl-mesa0) or "
+                        "pass --no-frames",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
             x = rec.x_next
             reached = bool(ep.info.goal.contains(x))
             snap = _snapshot(ep, rec.tube_lo, rec.tube_hi, bound)
@@ -452,7 +465,7 @@ def _plan_tube(ep: Episode, x, dec: Decision, bound) -> Tube | None:
     return ep.planner.rollout(x, bound, np.array(seq)[None])
 
 
-def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float, frames: bool):
+def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> StepRecord:
     system, plant, gp, info = ep.system, ep.plant, ep.gp, ep.info
     tube = _plan_tube(ep, x, dec, bound)
     S = info.substeps
@@ -484,7 +497,6 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float, frames
         else (ep.controller.safety(x) if p is SAFETY else np.asarray(p, float))
         for i, p in enumerate(dec.plan)
     ])
-    frame = plant.render() if frames else None
     res = dec.result if dec.result is not None else (dec.tried[-1] if dec.tried else None)
     nan_n = np.full(system.n, np.nan)
     return StepRecord(
@@ -513,7 +525,6 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float, frames
         observation_z=z_obs,
         observation_w=w_obs,
         events=tuple(events),
-        frame=frame,
         containment_checked=checked,
     )
 

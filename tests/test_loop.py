@@ -145,3 +145,20 @@ def test_start_outside_the_safe_box_is_rejected():
         dataclasses.replace(scn, x0=(3.0, 0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="goal"):
         dataclasses.replace(scn, goal=Box([3.2, -0.5, -1, -1], [4.3, 0.5, 1, 1]))
+
+
+def test_a_plant_that_cannot_render_only_loses_the_frames():
+    from safemm.loop import make_scenario_plant
+
+    scn = load_scenario("car_paper")
+    plant = make_scenario_plant(scn, scn.system_obj())
+
+    def broken():
+        raise RuntimeError("no EGL display")
+
+    plant.render = broken
+    records = []
+    with pytest.warns(RuntimeWarning, match="no EGL display"):
+        s = run_scenario(scn, plant=plant, steps=2, frames=True, progress=False,
+                         on_step=records.append)
+    assert s["steps"] == 2 and all(r.frame is None for r in records)
