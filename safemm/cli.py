@@ -127,6 +127,9 @@ def run_command(args: argparse.Namespace) -> int:
     def keep(rec):
         box["last"] = rec
 
+    if not args.no_progress:
+        print(f"{scn.name}: building the episode (a first run compiles the rollout kernels, "
+              "about 25 s; later runs load them from the cache)", file=sys.stderr)
     try:
         with threadpool_limits(1):  # small matrices: BLAS threads only contend
             summary = run_scenario(
