@@ -162,3 +162,16 @@ def test_a_plant_that_cannot_render_only_loses_the_frames():
         s = run_scenario(scn, plant=plant, steps=2, frames=True, progress=False,
                          on_step=records.append)
     assert s["steps"] == 2 and all(r.frame is None for r in records)
+
+
+def test_explore_plans_end_in_the_terminal_box_when_one_is_given():
+    term = Box([-4.5, -4.0, -2.0, -8.0, -1.0, -4.0], [4.5, 4.0, 0.0, 8.0, 1.0, 4.0])
+    scn = dataclasses.replace(load_scenario("quad_paper"), terminal=term)
+    records = []
+    run_scenario(scn, steps=3, progress=False, on_step=records.append)
+    explore = [r for r in records if r.mode == "explore"]
+    assert explore
+    for r in explore:
+        assert term.contains(Box(r.tube_lo[-1], r.tube_hi[-1]))
+    with pytest.raises(ValueError, match="terminal"):
+        dataclasses.replace(scn, terminal=Box([-9.0] * 6, [9.0] * 6))
