@@ -22,7 +22,7 @@ import numpy as np
 
 from safemm.box import Box
 from safemm.planner import CostSpec, PlanResult, Planner, SearchConfig
-from safemm.reach import Tube, inside, intersects_any, reach_tube
+from safemm.reach import Tube, intersects_any
 from safemm.records import GPSnapshot, RunInfo, StepRecord
 from safemm.safety import make_safety
 from safemm.tables import TabulatedBound
@@ -389,7 +389,7 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
     limit = scn.max_steps if steps is None else int(steps)
     if limit < 1:
         raise ValueError(f"the step limit must be positive, got {limit}")
-    system, gp, ctl = ep.system, ep.gp, ep.controller
+    gp, ctl = ep.gp, ep.controller
     x = ep.plant.reset(np.array(scn.x0, float))
     records: list[StepRecord] = []
     summary = _summary(ep, records, reached=False, interrupted=False)

@@ -11,7 +11,7 @@ A safety controller is a callable ``policy(x) -> u`` with ``u`` in ``U``. Its at
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np

@@ -5,6 +5,7 @@ studies' ground truths of the unknown function."""
 from safemm.plants.base import Plant, StepOutcome
 from safemm.plants.car import CarPlant
 from safemm.plants.factory import make_plant
+from safemm.plants.mjcommon import MujocoPlant
 from safemm.plants.ode import OdePlant
 from safemm.plants.paths import models_dir
 from safemm.plants.quadrotor import QuadrotorPlant
@@ -16,6 +17,7 @@ __all__ = [
     "OdePlant",
     "CarPlant",
     "QuadrotorPlant",
+    "MujocoPlant",
     "reference_ice",
     "ReferenceWind",
     "RandomWind",

@@ -36,13 +36,11 @@ import numpy as np
 
 from safemm.plants.base import StepOutcome, check_input, check_state, steps_per_control
 from safemm.plants.mjcommon import (
-    FrameRenderer,
+    MujocoPlant,
     _mujoco,
     actuator_id,
     body_id,
     joint_address,
-    load_model,
-    warning_count,
 )
 from safemm.plants.truths import _as_points
 from safemm.systems import KinematicBicycle, make_system
@@ -70,7 +68,7 @@ def ackermann(delta, wheel_y, wheelbase):
     return np.arctan2(wheelbase * t, wheelbase - wheel_y * t)
 
 
-class CarPlant:
+class CarPlant(MujocoPlant):
     """MuJoCo car (``models/scene_icy_road.xml``), state ``(X, Y, psi, v)``.
 
     ``X, Y`` is the position of the bicycle's reference point (``l_r`` ahead of the rear
@@ -122,15 +120,8 @@ class CarPlant:
         slip_tol: float = 0.02,
         track_tol: float = 0.005,
     ) -> None:
-        mujoco = _mujoco()
         self.system: KinematicBicycle = make_system("car", a_max=6.0)
-        self.scene = scene
-        self.model = load_model(scene)
-        if physics_dt is not None:
-            self.model.opt.timestep = float(physics_dt)
-        self.dt = float(self.model.opt.timestep)
-        self.h = float(h)
-        self.substeps = steps_per_control(self.h, self.dt)
+        super().__init__(scene, h, physics_dt, render_size)
         if obs_window is None:
             obs_window = self.dt
         if not (0 < obs_window <= self.h):
@@ -163,8 +154,7 @@ class CarPlant:
         p = self.system.params
         self.wheelbase = p.l_f + p.l_r
         self._read_grid()
-        self.data = mujoco.MjData(m)
-        self._renderer = FrameRenderer(m, "track", render_size)
+        self._make_data()
         self._a = 0.0
         self._v_ref = 0.0
         self._unit_servo = np.zeros(len(self._servo_act))
@@ -363,15 +353,3 @@ class CarPlant:
             w_obs = np.array([1.0 - vdot / self._a])
         return StepOutcome(x=x.copy(), path=path, path_t=t, z_obs=z_obs, w_obs=w_obs)
 
-    @property
-    def warnings(self) -> int:
-        """Total of MuJoCo's warning counters since the last reset."""
-        return warning_count(self.data)
-
-    def render(self) -> np.ndarray:
-        """RGB frame (H, W, 3) uint8 of the tracking camera."""
-        return self._renderer.render(self.data)
-
-    def close(self) -> None:
-        """Release the renderer."""
-        self._renderer.close()

@@ -20,6 +20,7 @@ __all__ = [
     "actuator_id",
     "warning_count",
     "FrameRenderer",
+    "MujocoPlant",
 ]
 
 
@@ -113,3 +114,54 @@ class FrameRenderer:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+class MujocoPlant:
+    """What both MuJoCo plants share: the scene loaded once, the control step ``h`` kept
+    apart from the physics step, the data, the tracking camera.
+
+    Subclasses resolve their joint, actuator and body names once (with
+    :func:`joint_address`, :func:`actuator_id`, :func:`body_id`, which name a missing one)
+    and implement ``reset``, ``step``, ``truth`` and ``observe_at``.
+
+    Parameters
+    ----------
+    scene : str or Path
+        MJCF scene (a name inside ``models/`` or a path); a missing or invalid file raises
+        an error naming it.
+    h : float
+        Control step (s); a whole number of physics steps, else ``ValueError``.
+    physics_dt : float or None
+        Physics step (s); the scene's ``timestep`` when None.
+    render_size : tuple of int
+        ``(width, height)`` of :meth:`render` frames.
+    """
+
+    def __init__(self, scene, h: float, physics_dt: float | None, render_size) -> None:
+        from safemm.plants.base import steps_per_control
+
+        self.scene = scene
+        self.model = load_model(scene)
+        if physics_dt is not None:
+            self.model.opt.timestep = float(physics_dt)
+        self.dt = float(self.model.opt.timestep)
+        self.h = float(h)
+        self.substeps = steps_per_control(self.h, self.dt)
+        self._renderer = FrameRenderer(self.model, "track", render_size)
+
+    def _make_data(self) -> None:
+        """Create ``self.data`` once the subclass has finished editing the model."""
+        self.data = mujoco.MjData(self.model)
+
+    @property
+    def warnings(self) -> int:
+        """Total of MuJoCo's warning counters since the last reset."""
+        return warning_count(self.data)
+
+    def render(self) -> np.ndarray:
+        """RGB frame (H, W, 3) uint8 of the tracking camera."""
+        return self._renderer.render(self.data)
+
+    def close(self) -> None:
+        """Release the renderer."""
+        self._renderer.close()

@@ -7,15 +7,13 @@ from typing import Callable
 
 import numpy as np
 
-from safemm.plants.base import StepOutcome, check_input, check_state, steps_per_control
+from safemm.plants.base import StepOutcome, check_input, check_state
 from safemm.plants.mjcommon import (
-    FrameRenderer,
+    MujocoPlant,
     _mujoco,
     actuator_id,
     body_id,
     joint_address,
-    load_model,
-    warning_count,
 )
 from safemm.plants.ode import measure_unknown
 from safemm.plants.truths import ReferenceWind
@@ -27,7 +25,7 @@ JOINTS = ("y", "z", "theta")
 """Joint names the plant reads (slide y, slide z, roll hinge)."""
 
 
-class QuadrotorPlant:
+class QuadrotorPlant(MujocoPlant):
     """MuJoCo planar quadrotor (``models/scene_wind.xml``) pushed by a known wind.
 
     Each physics step the wind force ``mass * (g1(z), g2(z))`` is written to
@@ -61,24 +59,16 @@ class QuadrotorPlant:
         physics_dt: float | None = None,
         render_size: tuple[int, int] = (480, 360),
     ) -> None:
-        mujoco = _mujoco()
         self.system: PlanarQuadrotor = make_system("quadrotor")
         self.wind = ReferenceWind() if wind is None else wind
         if not callable(self.wind):
             raise TypeError(f"wind must be callable z -> (g1, g2), got {self.wind!r}")
-        self.scene = scene
-        self.model = load_model(scene)
-        if physics_dt is not None:
-            self.model.opt.timestep = float(physics_dt)
-        self.dt = float(self.model.opt.timestep)
-        self.h = float(h)
-        self.substeps = steps_per_control(self.h, self.dt)
+        super().__init__(scene, h, physics_dt, render_size)
         self._qadr = [joint_address(self.model, j, scene) for j in JOINTS]
         self._body = body_id(self.model, "quadrotor", scene)
         self._act = [actuator_id(self.model, a, scene) for a in ("u1", "u2")]
         self.mass = float(self.model.body_subtreemass[self._body])
-        self.data = mujoco.MjData(self.model)
-        self._renderer = FrameRenderer(self.model, "track", render_size)
+        self._make_data()
         self.state = np.zeros(self.system.n)
         self.reset(np.zeros(self.system.n))
 
@@ -145,15 +135,3 @@ class QuadrotorPlant:
         t = self.dt * np.arange(self.substeps + 1)
         return StepOutcome(x=x.copy(), path=path, path_t=t, z_obs=z_obs, w_obs=w_obs)
 
-    @property
-    def warnings(self) -> int:
-        """Total of MuJoCo's warning counters since the last reset."""
-        return warning_count(self.data)
-
-    def render(self) -> np.ndarray:
-        """RGB frame (H, W, 3) uint8 of the tracking camera."""
-        return self._renderer.render(self.data)
-
-    def close(self) -> None:
-        """Release the renderer."""
-        self._renderer.close()
