@@ -29,6 +29,8 @@ the one the next plan uses, at ``step = k + 1``.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import rerun as rr
 
@@ -134,14 +136,19 @@ class RerunLogger:
         :meth:`end` disconnects the recording's sinks, which finalises an ``.rrd`` file
         (footer written) even if the process is about to be interrupted again; pass
         ``False`` to keep a served viewer alive after the run.
+    flush_timeout_s : float
+        How long :meth:`end` waits for the sinks to take the data (s); a viewer given to
+        ``--connect`` that never came up must not hang the end of a run.
     """
 
-    def __init__(self, recording: rr.RecordingStream, frames: bool = True, disconnect_on_end: bool = True) -> None:
+    def __init__(self, recording: rr.RecordingStream, frames: bool = True, disconnect_on_end: bool = True,
+                 flush_timeout_s: float = 5.0) -> None:
         if not isinstance(recording, rr.RecordingStream):
             raise TypeError(f"recording must be a rerun.RecordingStream, got {type(recording).__name__}")
         self.rec = recording
         self.frames = bool(frames)
         self.disconnect_on_end = bool(disconnect_on_end)
+        self.flush_timeout_s = float(flush_timeout_s)
         self.info: RunInfo | None = None
         self._paths: dict[tuple[int, int], list[np.ndarray]] = {}
         self._extents: dict[tuple[int, int], Box] = {}
@@ -269,7 +276,12 @@ class RerunLogger:
         self.rec.log("summary", rr.TextDocument(f"# Run summary\n\n{lines}\n", media_type=rr.MediaType.MARKDOWN), static=True)
         level = rr.TextLogLevel.WARN if summary.get("interrupted") else rr.TextLogLevel.INFO
         self.rec.log("log/events", rr.TextLog(f"run ended: {summary}", level=level))
-        self.rec.flush()
+        try:
+            # bounded: a --connect sink whose viewer never came up would block forever
+            self.rec.flush(timeout_sec=self.flush_timeout_s)
+        except Exception as exc:
+            warnings.warn(f"rerun: the recording was not fully delivered ({exc})",
+                          RuntimeWarning, stacklevel=2)
         if self.disconnect_on_end:
             self.rec.disconnect()
 
