@@ -50,7 +50,7 @@ class SearchConfig:
 
     candidates: int = 256
     """Sequences sampled per iteration."""
-    iterations: int = 5
+    iterations: int = 4
     """Cross-entropy iterations."""
     elite: int = 24
     """Sequences kept to refit the sampling distribution."""
