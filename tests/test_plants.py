@@ -363,3 +363,12 @@ def test_render_returns_a_frame(which, car, quad):
     assert frame.shape == (360, 480, 3) and frame.dtype == np.uint8
     assert frame.std() > 5.0
     assert OdePlant(make_system("car"), reference_ice(), 0.05).render() is None
+
+
+def test_models_dir_search_order(tmp_path, monkeypatch):
+    from safemm.plants.paths import models_dir
+
+    monkeypatch.setenv("SAFEMM_MODELS", str(tmp_path))
+    assert models_dir() == tmp_path
+    monkeypatch.setenv("SAFEMM_MODELS", str(tmp_path / "missing"))
+    assert (models_dir() / "scene_wind.xml").is_file()  # falls back to the repository's

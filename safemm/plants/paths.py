@@ -1,27 +1,38 @@
-"""Where the MJCF models live: ``models/`` at the repository root (editable install)."""
+"""Where the MJCF models live: ``$SAFEMM_MODELS`` if set, else ``models/`` at the
+repository root (editable install), else ``<prefix>/share/safemm/models`` (a regular
+install ships them there)."""
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 __all__ = ["models_dir", "model_path"]
 
 
 def models_dir() -> Path:
-    """The repository's ``models/`` directory.
+    """The directory of the MJCF models (module docstring for the search order).
 
     Raises
     ------
     FileNotFoundError
-        If the directory does not exist (the package is not an editable checkout).
+        If none of the candidates exists, naming them.
     """
-    path = Path(__file__).resolve().parents[2] / "models"
-    if not path.is_dir():
-        raise FileNotFoundError(
-            f"MJCF models directory {path} not found: safemm.plants expects the repository "
-            "layout of an editable install (pip install -e .)"
-        )
-    return path
+    env = os.environ.get("SAFEMM_MODELS")
+    candidates = [Path(env)] if env else []
+    candidates += [
+        Path(__file__).resolve().parents[2] / "models",
+        Path(sys.prefix) / "share" / "safemm" / "models",
+    ]
+    for path in candidates:
+        if path.is_dir():
+            return path
+    raise FileNotFoundError(
+        "MJCF models directory not found; looked in "
+        + ", ".join(str(p) for p in candidates)
+        + " (set SAFEMM_MODELS, or install with pip install -e . from the repository)"
+    )
 
 
 def model_path(name: str | Path) -> Path:
