@@ -48,11 +48,7 @@ SYSTEMS = ("car", "quadrotor")
 FAKE_RUN = Path(__file__).resolve().parent / "_fake_run.py"
 
 
-@pytest.fixture(autouse=True)
-def _strict_rerun():
-    rr.set_strict_mode(True)
-    yield
-    rr.set_strict_mode(False)
+pytestmark = pytest.mark.usefixtures("strict_rerun")
 
 
 def _mjcf(tmp_path: Path) -> Path:

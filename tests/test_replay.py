@@ -24,11 +24,7 @@ from _fake_run import assert_gp_equal, assert_record_equal, record_fake, rrd_ent
 FAKE_RUN = Path(__file__).resolve().parent / "_fake_run.py"
 
 
-@pytest.fixture(autouse=True)
-def _strict_rerun():
-    rr.set_strict_mode(True)
-    yield
-    rr.set_strict_mode(False)
+pytestmark = pytest.mark.usefixtures("strict_rerun")
 
 
 def _replay_to(mcap, rrd: Path) -> dict:
