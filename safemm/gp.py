@@ -46,6 +46,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 
 from safemm.records import GPSnapshot
+from safemm.tables import sparse_table as _sparse_table
 
 __all__ = ["GPLearner", "kernel_metric", "BOUND_MODES"]
 
@@ -110,38 +111,6 @@ def _positive(value: Any, name: str, allow_zero: bool = False) -> float:
         what = "non-negative" if allow_zero else "positive"
         raise ValueError(f"{name} must be finite and {what}, got {value!r}")
     return v
-
-
-def _sparse_table(values: np.ndarray, fn: np.ufunc) -> np.ndarray:
-    """q-dimensional sparse table of ``values (G_1, ..., G_q, p)`` under ``fn``.
-
-    Returns shape ``(L_1, ..., L_q, G_1, ..., G_q, p)`` with ``L_a = floor(log2 G_a) + 1``:
-    entry ``[k_1..k_q, i_1..i_q]`` is ``fn`` over the block ``i_a <= j_a < i_a + 2^k_a``
-    (valid where ``i_a + 2^k_a <= G_a``; other entries hold harmless partial reductions
-    that queries never read). Level ``k`` along an axis combines two blocks of level
-    ``k - 1``, axis by axis, in place.
-    """
-    q = values.ndim - 1
-    g = values.shape[:q]
-    levels = tuple(int(np.floor(np.log2(n))) + 1 for n in g)
-    out = np.empty(levels + values.shape)
-    out[(0,) * q] = values
-    for a in range(q):
-        n = g[a]
-        ax = 2 * a  # data axis a in a view that keeps the level axes before a
-        for k in range(1, levels[a]):
-            s = 1 << (k - 1)
-            prev = out[tuple(slice(None) if b < a else (k - 1 if b == a else 0) for b in range(q))]
-            cur = out[tuple(slice(None) if b < a else (k if b == a else 0) for b in range(q))]
-            head = [slice(None)] * prev.ndim
-            tail = [slice(None)] * prev.ndim
-            rest = [slice(None)] * prev.ndim
-            head[ax] = slice(0, n - s)
-            tail[ax] = slice(s, n)
-            rest[ax] = slice(n - s, n)
-            fn(prev[tuple(head)], prev[tuple(tail)], out=cur[tuple(head)])
-            cur[tuple(rest)] = prev[tuple(rest)]
-    return out
 
 
 class GPLearner:

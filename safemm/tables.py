@@ -19,19 +19,38 @@ import numpy as np
 
 from safemm.box import Box
 
-__all__ = ["TabulatedBound"]
+__all__ = ["TabulatedBound", "sparse_table"]
 
 
-def _sparse_1d(v: np.ndarray, op) -> np.ndarray:
-    """Sparse table over axis 0 of ``v`` (G, ...): level k holds op over 2^k cells."""
-    g = v.shape[0]
-    levels = max(1, int(np.floor(np.log2(g))) + 1)
-    out = np.empty((levels,) + v.shape)
-    out[0] = v
-    for k in range(1, levels):
-        s = 1 << (k - 1)
-        out[k] = out[k - 1]
-        out[k, : g - s] = op(out[k - 1, : g - s], out[k - 1, s:])
+def sparse_table(values: np.ndarray, fn: np.ufunc) -> np.ndarray:
+    """q-dimensional sparse table of ``values (G_1, ..., G_q, p)`` under ``fn``.
+
+    Returns shape ``(L_1, ..., L_q, G_1, ..., G_q, p)`` with ``L_a = floor(log2 G_a) + 1``:
+    entry ``[k_1..k_q, i_1..i_q]`` is ``fn`` over the block ``i_a <= j_a < i_a + 2^k_a``
+    (valid where ``i_a + 2^k_a <= G_a``; other entries hold harmless partial reductions
+    that queries never read). Level ``k`` along an axis combines two blocks of level
+    ``k - 1``, axis by axis, in place.
+    """
+    q = values.ndim - 1
+    g = values.shape[:q]
+    levels = tuple(int(np.floor(np.log2(n))) + 1 for n in g)
+    out = np.empty(levels + values.shape)
+    out[(0,) * q] = values
+    for a in range(q):
+        n = g[a]
+        ax = 2 * a  # data axis a in a view that keeps the level axes before a
+        for k in range(1, levels[a]):
+            s = 1 << (k - 1)
+            prev = out[tuple(slice(None) if b < a else (k - 1 if b == a else 0) for b in range(q))]
+            cur = out[tuple(slice(None) if b < a else (k if b == a else 0) for b in range(q))]
+            head = [slice(None)] * prev.ndim
+            tail = [slice(None)] * prev.ndim
+            rest = [slice(None)] * prev.ndim
+            head[ax] = slice(0, n - s)
+            tail[ax] = slice(s, n)
+            rest[ax] = slice(n - s, n)
+            fn(prev[tuple(head)], prev[tuple(tail)], out=cur[tuple(head)])
+            cur[tuple(rest)] = prev[tuple(rest)]
     return out
 
 
@@ -82,16 +101,9 @@ class TabulatedBound:
         wlo, whi = bound.box_bounds(lo, hi)
         glo, ghi = bound.box_bounds(np.full(q, -np.inf), np.full(q, np.inf))
         wlo, whi = np.asarray(wlo, float), np.asarray(whi, float)
-        if q == 1:
-            tmin = _sparse_1d(wlo, np.minimum)
-            tmax = _sparse_1d(whi, np.maximum)
-        else:
-            tx_min = _sparse_1d(wlo, np.minimum)  # over x: (Lx, Gx, Gy, p)
-            tx_max = _sparse_1d(whi, np.maximum)
-            # then over y: (Ly, Gy, Lx, Gx, p) -> (Lx, Ly, Gx, Gy, p)
-            order = (2, 0, 3, 1, 4)
-            tmin = _sparse_1d(np.moveaxis(tx_min, 2, 0), np.minimum).transpose(order)
-            tmax = _sparse_1d(np.moveaxis(tx_max, 2, 0), np.maximum).transpose(order)
+        # 1-D: (L, G, p); 2-D: (Lx, Ly, Gx, Gy, p)
+        tmin = sparse_table(wlo, np.minimum)
+        tmax = sparse_table(whi, np.maximum)
         return cls(
             domain.lo.copy(),
             domain.hi.copy(),
