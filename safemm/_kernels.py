@@ -38,67 +38,6 @@ def _has(lo, hi, phase):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _d_sin(a, ah):
-    lo = min(a, ah)
-    hi = max(a, ah)
-    if a <= ah:
-        if _has(lo, hi, -_HALF_PI):
-            return -1.0
-        return min(math.sin(lo), math.sin(hi))
-    if _has(lo, hi, _HALF_PI):
-        return 1.0
-    return max(math.sin(lo), math.sin(hi))
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _d_cos(a, ah):
-    lo = min(a, ah)
-    hi = max(a, ah)
-    if a <= ah:
-        if _has(lo, hi, math.pi):
-            return -1.0
-        return min(math.cos(lo), math.cos(hi))
-    if _has(lo, hi, 0.0):
-        return 1.0
-    return max(math.cos(lo), math.cos(hi))
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _d_mul(b1, b2, c1, c2):
-    p1 = b1 * b2
-    p2 = c1 * b2
-    p3 = b1 * c2
-    p4 = c1 * c2
-    if b1 <= c1 and b2 <= c2:
-        return min(min(p1, p2), min(p3, p4))
-    return max(max(p1, p2), max(p3, p4))
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _d(code, prm, x, u, w, xh, wh, out):
-    if code == CAR:
-        l_f, l_r = prm[0], prm[1]
-        beta = math.atan(l_r / (l_f + l_r) * math.tan(u[1]))
-        psi = x[2] + beta
-        psih = xh[2] + beta
-        v, vh = x[3], xh[3]
-        out[0] = _d_mul(v, _d_cos(psi, psih), vh, _d_cos(psih, psi))
-        out[1] = _d_mul(v, _d_sin(psi, psih), vh, _d_sin(psih, psi))
-        c = math.sin(beta) / l_r
-        out[2] = c * v if c >= 0.0 else c * vh
-        out[3] = _d_mul(1.0 - wh[0], u[0], 1.0 - w[0], u[0])
-    else:
-        a_g = prm[0]
-        th, thh = x[4], xh[4]
-        out[0] = x[1]
-        out[1] = -_d_mul(u[0], _d_sin(thh, th), u[0], _d_sin(th, thh)) + w[0]
-        out[2] = x[3]
-        out[3] = _d_mul(u[0], _d_cos(th, thh), u[0], _d_cos(thh, th)) - a_g + w[1]
-        out[4] = x[5]
-        out[5] = u[1]
-
-
-@njit(cache=True, error_model="numpy", inline="always")
 def _sin_range(lo, hi):
     mn = -1.0 if _has(lo, hi, -_HALF_PI) else min(math.sin(lo), math.sin(hi))
     mx = 1.0 if _has(lo, hi, _HALF_PI) else max(math.sin(lo), math.sin(hi))
@@ -118,7 +57,8 @@ def _e(code, prm, lo, hi, u, wlo, whi, slo, shi):
     ``shi = d(hi, u, whi, lo, wlo)``, sharing the ranges of sin and cos: for ordered
     arguments the tight decompositions of the two corners are the minimum and maximum of
     the same range, and the product decomposition the minimum and maximum of the same
-    four products (same operations as :func:`_d`, so the same floating-point results)."""
+    four products (the operations of ``System.d`` in :mod:`safemm.systems`, so the same
+    floating-point results: ``tests/test_reach.py`` compares both backends)."""
     if code == CAR:
         l_f, l_r = prm[0], prm[1]
         beta = math.atan(l_r / (l_f + l_r) * math.tan(u[1]))
