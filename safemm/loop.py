@@ -492,10 +492,9 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> Ste
         events.append(f"containment violated at step {k}: state left the predicted box")
     if unsafe_hit:
         events.append(f"UNSAFE: the plant entered an unsafe box during step {k}")
+    # safety actions as evaluated at the step start (what the first one applies first)
     plan_inputs = np.array([
-        (dec.action(x) if callable(dec.action) else dec.action) if i == 0 and p is SAFETY
-        else (ep.controller.safety(x) if p is SAFETY else np.asarray(p, float))
-        for i, p in enumerate(dec.plan)
+        ep.controller.safety(x) if p is SAFETY else np.asarray(p, float) for p in dec.plan
     ])
     res = dec.result if dec.result is not None else (dec.tried[-1] if dec.tried else None)
     nan_n = np.full(system.n, np.nan)

@@ -211,19 +211,16 @@ def _slopes(system, bound, lo, hi, u, residual):
     return s_lo, s_hi
 
 
-def _certified_substep(system, bound, lo0, hi0, u, tau, residual, max_iter, s_lo, s_hi,
-                       guess_pad=None, contractions=None):
+def _certified_substep(system, bound, lo0, hi0, u, tau, residual, max_iter, s_lo, s_hi):
     """One frozen-slope step (module docstring) from the box ``[lo0, hi0]``.
 
     ``s_lo, s_hi`` seed the first guess of the enclosure (the slopes at the start box,
     or those verified on the previous sub-step's enclosure). Returns the end box, the
     enclosure, the slopes verified on it and the mask of rows that verified.
     """
-    guess_pad = GUESS_PAD if guess_pad is None else guess_pad
-    contractions = CONTRACTIONS if contractions is None else contractions
     c_lo = lo0 + tau * np.minimum(s_lo, 0.0)
     c_hi = hi0 + tau * np.maximum(s_hi, 0.0)
-    pad = guess_pad * (c_hi - c_lo) + 1e-9 * (1.0 + np.abs(c_lo) + np.abs(c_hi))
+    pad = GUESS_PAD * (c_hi - c_lo) + 1e-9 * (1.0 + np.abs(c_lo) + np.abs(c_hi))
     e_lo, e_hi = c_lo - pad, c_hi + pad
     n_rows = lo0.shape[0]
     ok = np.zeros(n_rows, dtype=bool)
@@ -253,7 +250,7 @@ def _certified_substep(system, bound, lo0, hi0, u, tau, residual, max_iter, s_lo
         pad = 0.2 * (n_hi - n_lo) + 1e-9 * (1.0 + np.abs(n_lo) + np.abs(n_hi))
         e_lo = np.where(bad & (c_lo < e_lo), n_lo - pad, e_lo)
         e_hi = np.where(bad & (c_hi > e_hi), n_hi + pad, e_hi)
-    for _ in range(contractions):
+    for _ in range(CONTRACTIONS):
         # Contraction: the verified candidate lies inside its enclosure, so the slopes on
         # it are tighter (inclusion monotonicity) and its own candidate lies inside it.
         s_lo, s_hi = _slopes(system, bound, g_lo, g_hi, u, residual)
