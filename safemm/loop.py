@@ -421,7 +421,8 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
                     )
             x = rec.x_next
             reached = bool(ep.info.goal.contains(x))
-            snap = _snapshot(ep, rec.tube_lo, rec.tube_hi, bound)
+            # the GP on its plotting grid, only when somebody draws it
+            snap = _snapshot(ep, rec.tube_lo, rec.tube_hi, bound) if loggers else None
             t_bound = time.perf_counter()
             bound = _bound_for(ep)  # the GP was updated in _execute
             rec = dataclasses.replace(rec, bound_time_s=time.perf_counter() - t_bound)
