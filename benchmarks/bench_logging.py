@@ -23,9 +23,9 @@ import numpy as np
 import rerun as rr
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from _fake_run import fake_run  # noqa: E402
+from _fake_run import fake_run
 
-from safemm.logging import McapLogger, MultiLogger, RerunLogger, default_blueprint  # noqa: E402
+from safemm.logging import McapLogger, MultiLogger, RerunLogger, default_blueprint
 
 
 def _frames(k: int, h: int, w: int, rng: np.random.Generator) -> np.ndarray:

@@ -15,10 +15,9 @@ import time
 
 import numba
 import numpy as np
-
-import safemm.reach as reach
 from threadpoolctl import threadpool_limits
 
+import safemm.reach as reach
 from safemm import Box
 from safemm.gp import GPLearner
 from safemm.plants import ReferenceWind, reference_ice

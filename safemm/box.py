@@ -79,13 +79,13 @@ class Box:
 
     # -- construction -------------------------------------------------------------------
     @classmethod
-    def point(cls, x: Any) -> "Box":
+    def point(cls, x: Any) -> Box:
         """The degenerate box ``[x, x]``."""
         x = as_vector(x, "Box point")
         return cls(x, x)
 
     @classmethod
-    def from_stacked(cls, a: Any) -> "Box":
+    def from_stacked(cls, a: Any) -> Box:
         """Box ``[[a]]`` from the stacked form ``a = (x, x_hat)`` of eq. (1)."""
         a = as_vector(a, "stacked box")
         if a.shape[0] % 2:
@@ -120,7 +120,7 @@ class Box:
         if n != self.dim:
             raise ValueError(f"{what} has {n} components, the box has {self.dim}")
 
-    def contains(self, other: "Box | Any") -> bool:
+    def contains(self, other: Box | Any) -> bool:
         """Whether a point, or a whole box, lies in this box (closed)."""
         if isinstance(other, Box):
             self._check_dim(other.dim, "box")
@@ -129,7 +129,7 @@ class Box:
         self._check_dim(p.shape[0], "point")
         return bool(np.all(self.lo <= p) and np.all(p <= self.hi))
 
-    def intersects(self, other: "Box") -> bool:
+    def intersects(self, other: Box) -> bool:
         """Whether the closed boxes meet: Observation 1, eq. (19).
 
         ``[x, x'] ∩ [y, y'] != ∅  <=>  (x, x') <=_SE (y', y)``, i.e. ``x <= y'`` and
@@ -138,12 +138,12 @@ class Box:
         self._check_dim(other.dim, "box")
         return bool(np.all(self.lo <= other.hi) and np.all(other.lo <= self.hi))
 
-    def hull(self, other: "Box") -> "Box":
+    def hull(self, other: Box) -> Box:
         """Smallest box containing both."""
         self._check_dim(other.dim, "box")
         return Box(np.minimum(self.lo, other.lo), np.maximum(self.hi, other.hi))
 
-    def project(self, dims: Any) -> "Box":
+    def project(self, dims: Any) -> Box:
         """The box of the components ``dims``."""
         idx = np.asarray(dims, dtype=int)
         return Box(self.lo[idx], self.hi[idx])

@@ -343,7 +343,7 @@ class GPLearner:
             raise NotFittedError("this GPLearner has no data yet; call fit(Z, W) first")
 
     # -- learning ------------------------------------------------------------------------
-    def fit(self, Z: Any, W: Any) -> "GPLearner":
+    def fit(self, Z: Any, W: Any) -> GPLearner:
         """Replace the data and rebuild every cache.
 
         Parameters
@@ -363,7 +363,7 @@ class GPLearner:
         self._rebuild(Z.copy(), W.copy())
         return self
 
-    def update(self, z: Any, w: Any) -> "GPLearner":
+    def update(self, z: Any, w: Any) -> GPLearner:
         """Append one observation ``z (q,)``, ``w (p,)`` or many ``(N, q)``, ``(N, p)``.
 
         Without prior data this is :meth:`fit`. The kernel hyper-parameters are re-fitted

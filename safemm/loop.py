@@ -15,13 +15,13 @@ import dataclasses
 import sys
 import time
 import warnings
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Callable, Iterable
 
 import numpy as np
 
 from safemm.box import Box
-from safemm.planner import CostSpec, PlanResult, Planner, SearchConfig
+from safemm.planner import CostSpec, Planner, PlanResult, SearchConfig
 from safemm.reach import Tube, intersects_any
 from safemm.records import GPSnapshot, RunInfo, StepRecord
 from safemm.safety import make_safety

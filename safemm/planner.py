@@ -13,8 +13,8 @@ rollout certifies it: no solver status is trusted alone.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 

@@ -145,7 +145,7 @@ class Tube:
             return self.enc_lo, self.enc_hi
         return self.lo, self.hi
 
-    def select(self, i) -> "Tube":
+    def select(self, i) -> Tube:
         """The tube of sequence ``i`` (``N = 1``), or of the sequences an index array or
         boolean mask picks."""
         sl = slice(i, i + 1) if np.ndim(i) == 0 else np.asarray(i)

@@ -109,9 +109,11 @@ class StepRecord:
     """One of :data:`MODES`."""
     plan_inputs: np.ndarray
     """The plan ``Pi_k`` in force, shape ``(D, m)`` (safety actions as evaluated)."""
-    tube_lo: np.ndarray
-    """Lower corners of the plan's boxes at every sub-step end, shape ``(D*S + 1, n)``."""
-    tube_hi: np.ndarray
+    tube_lo: np.ndarray | None
+    """Lower corners of the plan's boxes at every sub-step end, shape ``(K + 1, n)``
+    with ``K <= D*S`` (a shifted plan has fewer concrete actions; None when the plan in
+    force holds only safety actions)."""
+    tube_hi: np.ndarray | None
     enc_lo: np.ndarray | None
     """Lower corners of the certified enclosures of every sub-step, ``(D*S, n)``."""
     enc_hi: np.ndarray | None
@@ -147,8 +149,17 @@ class StepRecord:
     bound_time_s: float = 0.0
     """Wall time to rebuild the planner's disturbance bound after the GP update (s)."""
     containment_checked: bool = True
-    """Whether a sound prediction existed to check ``contained`` against (False for a
-    step driven by a continuous safety feedback law, whose inputs are not known ahead)."""
+    """Whether a sound prediction existed to check ``contained`` against."""
+    band_violation: bool = False
+    """Whether this step's observation lay outside the band ``[w_lo, w_hi]`` that the
+    planner used at its input (the assumption the guarantee rests on, checked before the
+    GP update)."""
+    band_excess: np.ndarray | None = None
+    """How far the observation lay outside that band per component, shape ``(p,)``
+    (0 inside; None when there was no observation)."""
+    return_certified: bool | None = None
+    """Whether the plan in force ends in a certified return set
+    (:func:`safemm.certify.certify_return`); None when not checked."""
 
 
 class RunLogger(Protocol):

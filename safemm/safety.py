@@ -11,8 +11,8 @@ A safety controller is a callable ``policy(x) -> u`` with ``u`` in ``U``. Its at
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

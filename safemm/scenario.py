@@ -824,7 +824,7 @@ def scenario_from_dict(data: dict) -> Scenario:
     cost = _table(d["cost"], "cost", _COST_REQUIRED, _COST_OPTIONAL)
     planner = _table(d.get("planner", {}), "planner", (), _PLANNER_OPTIONAL)
     obs = []
-    for i, z in enumerate(_seq(d["initial_observations"], "initial_observations")):
+    for _i, z in enumerate(_seq(d["initial_observations"], "initial_observations")):
         # a scalar is a 1-vector (the quadrotor's single GP input z)
         obs.append([z] if isinstance(z, (int, float, str)) and q == 1 else z)
     input_box = (

@@ -79,7 +79,7 @@ class TabulatedBound:
     """Global upper bound, shape ``(p,)``."""
 
     @classmethod
-    def from_bound(cls, bound, domain: Box, cells) -> "TabulatedBound":
+    def from_bound(cls, bound, domain: Box, cells) -> TabulatedBound:
         """Tabulate ``bound.box_bounds`` on ``cells`` cells per axis over ``domain``."""
         q = domain.dim
         if q not in (1, 2):

@@ -149,7 +149,7 @@ def fake_run(
     else:
         z0 = np.array([[-2.0], [-1.0], [0.0]])
     gp0 = _gp(system, z0, info.beta, grid_n)
-    n, horizon, sub = len(info.state_names), info.horizon, info.substeps
+    _n, horizon, sub = len(info.state_names), info.horizon, info.substeps
 
     def gen() -> Iterator[tuple[StepRecord, GPSnapshot]]:
         x = info.x0.astype(float).copy()
@@ -220,7 +220,15 @@ def summary_of(records: list[StepRecord], interrupted: bool) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """Run a slow fake run through the loggers; ``try/finally logger.end(summary)``."""
-    from safemm.logging import MultiLogger, McapLogger, RerunLogger, add_logging_args, default_blueprint, start_rerun, default_mcap_path
+    from safemm.logging import (
+        McapLogger,
+        MultiLogger,
+        RerunLogger,
+        add_logging_args,
+        default_blueprint,
+        default_mcap_path,
+        start_rerun,
+    )
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--system", default="quadrotor")

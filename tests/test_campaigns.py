@@ -11,9 +11,9 @@ import pytest
 
 from safemm import Box
 from safemm.loop import run_scenario
-from safemm.scenario import load_scenario
 from safemm.reach import reach_tube
-from tests._mc import SineBand, simulate, start_points, tube_violation, TOL
+from safemm.scenario import load_scenario
+from tests._mc import TOL, SineBand, simulate, start_points, tube_violation
 
 pytestmark = pytest.mark.slow
 
@@ -54,7 +54,8 @@ def test_dense_monte_carlo_of_the_quadrotor_tube():
         for x0 in start_points(box0, 20, rng):
             sw = np.sort(rng.uniform(0, 1.0, size=12))
             signs = rng.choice([-1.0, 1.0], size=(13, 2))
-            w = lambda t, x: band.centre(x[2:3]) + signs[np.searchsorted(sw, t)] * band.delta
+            def w(t, x):
+                return band.centre(x[2:3]) + signs[np.searchsorted(sw, t)] * band.delta
             ts, xs = simulate(system, x0, seq[0], 0.2, w, tuple(sw))
             worst = max(worst, tube_violation(tube, ts, xs, 0))
     print(f"\ndense Monte Carlo: worst violation {worst:.3g}")

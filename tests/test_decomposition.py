@@ -36,9 +36,9 @@ def _dense_extremes(fn, lo: np.ndarray, hi: np.ndarray):
     s = np.linspace(0.0, 1.0, N_SAMPLES)
     mins, maxs = [], []
     for k in range(0, lo.size, CHUNK):
-        l, h = lo[k : k + CHUNK, None], hi[k : k + CHUNK, None]
-        t = l + (h - l) * s
-        t[:, 0], t[:, -1] = l[:, 0], h[:, 0]
+        lw, h = lo[k : k + CHUNK, None], hi[k : k + CHUNK, None]
+        t = lw + (h - lw) * s
+        t[:, 0], t[:, -1] = lw[:, 0], h[:, 0]
         v = fn(t)
         mins.append(v.min(axis=1))
         maxs.append(v.max(axis=1))

@@ -11,7 +11,6 @@ import pytest
 from sklearn.exceptions import NotFittedError
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
-
 from threadpoolctl import threadpool_limits
 
 from safemm.gp import GPLearner, _sparse_table, kernel_metric

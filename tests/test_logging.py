@@ -18,23 +18,23 @@ import pytest
 import rerun as rr
 from mcap.reader import make_reader
 
+from safemm.box import Box
 from safemm.logging import (
     McapLogger,
     MultiLogger,
     RerunLogger,
     add_logging_args,
+    codec,
     default_blueprint,
     default_mcap_path,
     default_rrd_path,
     start_rerun,
 )
-from safemm.logging import codec
 from safemm.logging.mcap_log import TOPICS, mjcf_files
 from safemm.logging.rerun_log import _boxes, colormap
-from safemm.box import Box
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _fake_run import (  # noqa: E402
+from _fake_run import (
     assert_gp_equal,
     assert_record_equal,
     fake_run,

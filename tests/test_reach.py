@@ -7,7 +7,7 @@ from safemm import Box
 from safemm.reach import IntervalBound, inside, intersects_any, reach_tube
 from safemm.systems import KinematicBicycle, PlanarQuadrotor
 from safemm.tables import TabulatedBound
-from tests._mc import SineBand, simulate, start_points, tube_violation, TOL
+from tests._mc import TOL, SineBand, simulate, start_points, tube_violation
 
 QUAD = PlanarQuadrotor()
 CAR = KinematicBicycle()

@@ -19,7 +19,7 @@ from safemm.logging import mcap_log, replay
 from safemm.logging.replay import read_run
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _fake_run import assert_gp_equal, assert_record_equal, record_fake, rrd_entities, rrd_verify  # noqa: E402
+from _fake_run import assert_gp_equal, assert_record_equal, record_fake, rrd_entities, rrd_verify
 
 FAKE_RUN = Path(__file__).resolve().parent / "_fake_run.py"
 
@@ -102,7 +102,7 @@ def test_file_missing_only_its_footer_keeps_every_step_and_the_summary(tmp_path)
 
 def test_sigkill_loses_at_most_the_last_second(tmp_path):
     delay = 0.25
-    rrd, mcap = tmp_path / "k.rrd", tmp_path / "k.mcap"
+    _rrd, mcap = tmp_path / "k.rrd", tmp_path / "k.mcap"
     proc = subprocess.Popen(
         [sys.executable, str(FAKE_RUN), "--system", "car", "--steps", "500", "--delay", str(delay),
          "--no-rrd", "--mcap", str(mcap)],

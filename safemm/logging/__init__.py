@@ -106,7 +106,7 @@ class MultiLogger:
         for lg in self.loggers:
             try:
                 lg.end(summary)
-            except BaseException as exc:  # noqa: BLE001 - every logger must get its end()
+            except BaseException as exc:
                 if first is None:
                     first = exc
                 else:

@@ -122,7 +122,7 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
     try:
         for md in NonSeekingReader(io.BytesIO(data)).iter_metadata():
             run.metadata[md.name] = dict(md.metadata)
-    except Exception:  # noqa: BLE001 - a cut file ends with any kind of parse error
+    except Exception:
         run.truncated = True
     records: list[dict] = []
     gps: dict[int, GPSnapshot] = {}
@@ -148,7 +148,7 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
             elif channel.topic == TOPICS["camera"]:
                 fields = _protobuf_fields(msg.data)
                 frames_by_time[msg.log_time] = fields.get(2, b"")
-    except Exception:  # noqa: BLE001 - a cut file ends with any kind of parse error
+    except Exception:
         run.truncated = True
     if run.info is None:
         raise ValueError("no /run/info message in the MCAP: not a safemm run, or cut before its first step")

@@ -8,10 +8,10 @@ from pathlib import Path
 # offscreen rendering: the GL backend is chosen when mujoco is first imported
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
-from safemm.plants.paths import model_path  # noqa: E402
+from safemm.plants.paths import model_path
 
 __all__ = [
     "load_model",
