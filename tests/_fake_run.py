@@ -301,6 +301,70 @@ def rrd_entities(path: str | Path) -> dict[str, dict]:
     return ents
 
 
+def rrd_rows(path: str | Path, entity: str) -> list[dict]:
+    """Rows of one entity of the recording in an ``.rrd`` (read with rerun's chunk reader),
+    in step order: ``{"step": k or None (static), column: value, ...}`` with columns named
+    ``"Archetype:component"`` (e.g. ``"TextLog:text"``, ``"Clear:is_recursive"``)."""
+    import rerun as rr
+
+    ent = "/" + entity.lstrip("/")
+    rows = []
+    for ch in rr.chunk.RrdReader(str(path)).stream():
+        if ch.entity_path != ent:
+            continue
+        rb = ch.to_record_batch()
+        cols = {n: rb.column(n).to_pylist() for n in rb.schema.names
+                if n not in ("log_time", "time", "rerun.controls.RowId")}
+        steps = cols.pop("step", [None] * rb.num_rows)
+        for i in range(rb.num_rows):
+            row = {"step": steps[i]}
+            row.update({n: v[i] for n, v in cols.items() if v[i] is not None})
+            rows.append(row)
+    return sorted(rows, key=lambda r: -1 if r["step"] is None else r["step"])
+
+
+def rrd_text_log(path: str | Path, entity: str = "log/events") -> list[tuple[int | None, str, str]]:
+    """``(step, level, text)`` of every TextLog row of ``entity``."""
+    out = []
+    for row in rrd_rows(path, entity):
+        if "TextLog:text" in row:
+            out.append((row["step"], row["TextLog:level"][0], row["TextLog:text"][0]))
+    return out
+
+
+def mcap_messages(source, topic: str) -> list[tuple[int, object]]:
+    """``(log_time, message)`` of every message on ``topic`` of an MCAP (path, bytes or
+    binary file): JSON channels as dicts, protobuf channels (Foxglove schemas) as
+    protobuf messages built from the file's own descriptors."""
+    import io
+    import json
+
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from mcap.reader import make_reader
+
+    if isinstance(source, (str, Path)):
+        data = Path(source).read_bytes()
+    elif isinstance(source, (bytes, bytearray)):
+        data = bytes(source)
+    else:
+        source.seek(0)
+        data = source.read()
+    classes: dict[int, type] = {}
+    out = []
+    for schema, channel, msg in make_reader(io.BytesIO(data)).iter_messages(topics=[topic]):
+        if channel.message_encoding == "json":
+            out.append((msg.log_time, json.loads(msg.data)))
+            continue
+        if schema.id not in classes:
+            fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+            pool = descriptor_pool.DescriptorPool()
+            for fd in fds.file:
+                pool.Add(fd)
+            classes[schema.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+        out.append((msg.log_time, classes[schema.id].FromString(msg.data)))
+    return out
+
+
 def record_fake(system: str, steps: int, rrd: Path | None, mcap, frames: bool = False, mjcf_path: str | None = None,
                 interrupted: bool = False, **kw) -> tuple[RunInfo, GPSnapshot, list[tuple[StepRecord, GPSnapshot]], dict]:
     """Log a fake run to ``rrd`` (rerun file, if given) and ``mcap`` (path or file, if given).
@@ -346,8 +410,10 @@ def assert_record_equal(r, s) -> None:
         va, vb = getattr(r, name), getattr(s, name)
         if isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
             assert same(va, vb), name
+        elif isinstance(va, float) and isinstance(vb, float) and np.isnan(va):
+            assert np.isnan(vb), name
         else:
-            assert va == vb, name
+            assert va == vb and type(va) is type(vb), name
 
 
 def assert_gp_equal(g, h) -> None:

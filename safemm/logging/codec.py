@@ -77,11 +77,14 @@ def encode_array(a: Any, binary: bool = False) -> Any:
         Write arrays of at least :data:`BINARY_MIN_SIZE` elements as
         ``{"dtype": "<f8", "shape": [...], "b64": "..."}`` (little-endian float64,
         base64): exact, about 4 times faster and 40 % smaller than decimal text.
+        Empty arrays of more than one dimension (e.g. a tube of shape ``(0, n)``) are
+        always written that way, so that their shape survives.
     """
     if a is None:
         return None
     arr = np.asarray(a, dtype=float)
-    if binary and arr.size >= BINARY_MIN_SIZE:
+    if (binary and arr.size >= BINARY_MIN_SIZE) or (arr.size == 0 and arr.ndim > 1):
+        # (an empty array of several dimensions in nested lists would lose its shape)
         raw = np.ascontiguousarray(arr, dtype="<f8").tobytes()
         return {"dtype": "<f8", "shape": list(arr.shape), "b64": base64.b64encode(raw).decode("ascii")}
     if arr.ndim == 0:
@@ -255,13 +258,18 @@ RECORD_SCHEMA: dict = {
         "contained": {"type": "boolean"},
         "unsafe_hit": {"type": "boolean"},
         "gp_size": {"type": "integer"},
-        "solve_time_s": {"type": "number"},
-        "step_time_s": {"type": "number"},
+        "solve_time_s": NUMBER,
+        "step_time_s": NUMBER,
         "solver_status": {"type": "string"},
         "cost": NUMBER,
         "feasible": {"type": "boolean"},
         "events": {"type": "array", "items": {"type": "string"}},
         "has_frame": {"type": "boolean"},
+        "bound_time_s": NUMBER,
+        "containment_checked": {"type": "boolean"},
+        "band_violation": {"type": "boolean"},
+        "band_excess": ARRAY,
+        "return_certified": {"type": ["boolean", "null"]},
     },
     "required": ["k", "t", "mode", "x", "u", "x_next"],
 }
@@ -280,19 +288,28 @@ def record_to_json(record: StepRecord) -> dict:
         contained=bool(record.contained),
         unsafe_hit=bool(record.unsafe_hit),
         gp_size=int(record.gp_size),
-        solve_time_s=float(record.solve_time_s),
-        step_time_s=float(record.step_time_s),
+        solve_time_s=_enc_float(float(record.solve_time_s)),
+        step_time_s=_enc_float(float(record.step_time_s)),
         solver_status=str(record.solver_status),
         cost=_enc_float(float(record.cost)),
         feasible=bool(record.feasible),
         events=list(record.events),
         has_frame=record.frame is not None,
+        bound_time_s=_enc_float(float(record.bound_time_s)),
+        containment_checked=bool(record.containment_checked),
+        band_violation=bool(record.band_violation),
+        band_excess=encode_array(record.band_excess),
+        return_certified=None if record.return_certified is None else bool(record.return_certified),
     )
     return out
 
 
 def record_from_json(d: dict, frame: np.ndarray | None = None) -> StepRecord:
     """Rebuild a :class:`~safemm.records.StepRecord` from :func:`record_to_json` output.
+
+    Fields that older files lack (``bound_time_s``, ``containment_checked``,
+    ``band_violation``, ``band_excess``, ``return_certified``) take the defaults of
+    :class:`~safemm.records.StepRecord`.
 
     Parameters
     ----------
@@ -311,13 +328,18 @@ def record_from_json(d: dict, frame: np.ndarray | None = None) -> StepRecord:
         contained=bool(d["contained"]),
         unsafe_hit=bool(d["unsafe_hit"]),
         gp_size=int(d["gp_size"]),
-        solve_time_s=float(d["solve_time_s"]),
-        step_time_s=float(d["step_time_s"]),
+        solve_time_s=_dec_float(d["solve_time_s"]),
+        step_time_s=_dec_float(d["step_time_s"]),
         solver_status=str(d["solver_status"]),
         cost=_dec_float(d["cost"]),
         feasible=bool(d["feasible"]),
         events=tuple(d.get("events", ())),
         frame=frame,
+        bound_time_s=_dec_float(d.get("bound_time_s", 0.0)),
+        containment_checked=bool(d.get("containment_checked", True)),
+        band_violation=bool(d.get("band_violation", False)),
+        band_excess=decode_array(d.get("band_excess"), 1),
+        return_certified=None if d.get("return_certified") is None else bool(d["return_certified"]),
         **arrays,
     )
 

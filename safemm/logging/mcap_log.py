@@ -10,12 +10,15 @@ topic              schema                     content
 /run/gp            safemm.GPSnapshot (JSON)   GP after begin (``after_step = -1``) and steps
 /state             safemm.State (JSON)        ``k``, ``t`` and one field per state
 /input             safemm.Input (JSON)        ``k``, ``t`` and one field per input
-/telemetry         safemm.Telemetry (JSON)    mode, planning time, containment, GP size
+/telemetry         safemm.Telemetry (JSON)    mode, planning time, containment, GP size,
+                                              band violation, return certificate
 /scene/static      foxglove.SceneUpdate       safe, goal and unsafe boxes (main plane)
-/scene/plan        foxglove.SceneUpdate       plan tube, enclosures, predicted box
+/scene/plan        foxglove.SceneUpdate       plan tube (labelled by mode), enclosures,
+                                              predicted box; deleted when absent
 /scene/path        foxglove.SceneUpdate       the plant's trajectory, one LinePrimitive a step
 /tf                foxglove.FrameTransform    ``world`` -> ``plant`` on the main plane
-/log               foxglove.Log               events and mode changes
+/log               foxglove.Log               events and mode changes (band violations
+                                              WARNING, unsafe entries ERROR)
 /camera            foxglove.CompressedImage   MuJoCo frames (JPEG)
 =================  =========================  =============================================
 
@@ -45,7 +48,16 @@ from foxglove import channels as fch
 from foxglove import messages as fm
 
 from safemm.logging import codec
-from safemm.logging.rerun_log import MODE_COLORS, finite_for_drawing, plane_extent
+from safemm.logging.events import (
+    ERROR,
+    INFO,
+    MODE_LABELS,
+    WARNING,
+    step_log_lines,
+    summary_level,
+    summary_safe,
+)
+from safemm.logging.rerun_log import MODE_COLORS, drawable_corners, plane_extent
 from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
 
 __all__ = ["McapLogger", "package_versions", "mjcf_files", "TOPICS"]
@@ -127,9 +139,11 @@ def _color(rgb: tuple[int, int, int], alpha: float) -> fm.Color:
 _IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 
 
-def _cubes(lo: np.ndarray, hi: np.ndarray, dims: list[int], ext, thick: float, z: float, color: fm.Color) -> list[fm.CubePrimitive]:
-    lo2 = finite_for_drawing(np.atleast_2d(lo)[:, dims].astype(float), ext)
-    hi2 = finite_for_drawing(np.atleast_2d(hi)[:, dims].astype(float), ext)
+def _cubes(lo: np.ndarray | None, hi: np.ndarray | None, dims: list[int], ext, thick: float, z: float, color: fm.Color) -> list[fm.CubePrimitive]:
+    """Cubes of the drawable boxes ``[lo, hi]`` on ``dims`` (see
+    :func:`~safemm.logging.rerun_log.drawable_corners`: None gives none, NaN boxes are
+    left out, infinite corners are drawn at ``ext``'s border)."""
+    lo2, hi2 = drawable_corners(lo, hi, dims, ext)
     c, s = (lo2 + hi2) / 2, hi2 - lo2
     return [
         fm.CubePrimitive(
@@ -139,6 +153,21 @@ def _cubes(lo: np.ndarray, hi: np.ndarray, dims: list[int], ext, thick: float, z
         )
         for ci, si in zip(c, s)
     ]
+
+
+def _label(lo: np.ndarray | None, hi: np.ndarray | None, dims: list[int], ext, z: float, text: str,
+           rgb: tuple[int, int, int]) -> list[fm.TextPrimitive]:
+    """A text label at the top edge of the last drawable box ``[lo, hi]`` (fixed size on
+    screen, facing the camera); none if no box can be drawn."""
+    lo2, hi2 = drawable_corners(lo, hi, dims, ext)
+    if not len(lo2):
+        return []
+    pos = fm.Vector3(x=float((lo2[-1, 0] + hi2[-1, 0]) / 2), y=float(hi2[-1, 1]), z=float(z))
+    return [fm.TextPrimitive(pose=fm.Pose(position=pos, orientation=_IDENTITY), billboard=True, font_size=14.0,
+                             scale_invariant=True, color=_color(rgb, 1.0), text=text)]
+
+
+_LEVELS = {INFO: fm.LogLevel.Info, WARNING: fm.LogLevel.Warning, ERROR: fm.LogLevel.Error}
 
 
 def _row_schema(title: str, names: tuple[str, ...], units: tuple[str, ...]) -> dict:
@@ -155,14 +184,19 @@ _TELEMETRY_SCHEMA = {
         "t": {"type": "number", "description": "time (s)"},
         "mode": {"type": "string", "enum": list(MODES)},
         "mode_index": {"type": "integer", "description": ", ".join(f"{i}={m}" for i, m in enumerate(MODES))},
-        "solve_time_s": {"type": "number", "description": "planning time (s)"},
-        "step_time_s": {"type": "number", "description": "whole step wall time (s)"},
+        "solve_time_s": {**codec.NUMBER, "description": "planning time (s)"},
+        "step_time_s": {**codec.NUMBER, "description": "whole step wall time (s)"},
         "contained": {"type": "integer", "description": "1 if the next state is in its predicted box"},
         "unsafe_hit": {"type": "integer"},
         "feasible": {"type": "integer"},
         "gp_size": {"type": "integer"},
         "cost": codec.NUMBER,
         "solver_status": {"type": "string"},
+        "band_violation": {"type": "integer", "description": "1 if the observation lay outside the GP band the planner used"},
+        "band_excess": {"type": ["number", "string", "null"],
+                        "description": "largest distance of the observation outside that band (0 inside; null: no observation)"},
+        "return_certified": {"type": ["integer", "null"],
+                             "description": "1 if the plan ends in a certified return set, 0 if not, null if not checked"},
     },
 }
 
@@ -341,22 +375,44 @@ class McapLogger:
         self._ch_input.log({"k": int(record.k), "t": t, **{n: float(v) for n, v in zip(info.input_names, np.asarray(record.u, float))}}, log_time=ns)
         self._ch_tele.log({
             "k": int(record.k), "t": t, "mode": record.mode, "mode_index": MODES.index(record.mode),
-            "solve_time_s": float(record.solve_time_s), "step_time_s": float(record.step_time_s),
+            "solve_time_s": codec.jsonable(float(record.solve_time_s)),
+            "step_time_s": codec.jsonable(float(record.step_time_s)),
             "contained": int(bool(record.contained)), "unsafe_hit": int(bool(record.unsafe_hit)),
             "feasible": int(bool(record.feasible)), "gp_size": int(record.gp_size),
             "cost": codec.jsonable(float(record.cost)), "solver_status": str(record.solver_status),
+            "band_violation": int(bool(record.band_violation)),
+            "band_excess": None if record.band_excess is None or not np.size(record.band_excess)
+            else codec.jsonable(float(np.max(np.asarray(record.band_excess, dtype=float)))),
+            "return_certified": None if record.return_certified is None else int(bool(record.return_certified)),
         }, log_time=ns)
         dims, ext, thick = self._geometry()
         rgb = MODE_COLORS[record.mode]
-        ents = [fm.SceneEntity(timestamp=stamp, frame_id="world", id="tube",
-                               cubes=_cubes(record.tube_lo, record.tube_hi, dims, ext, thick, thick, _color(rgb, 0.5)))]
-        if record.enc_lo is not None and record.enc_hi is not None:
-            ents.append(fm.SceneEntity(timestamp=stamp, frame_id="world", id="enclosures",
-                                       cubes=_cubes(record.enc_lo, record.enc_hi, dims, ext, thick / 2, thick / 2, _color(rgb, 0.15))))
-        ents.append(fm.SceneEntity(timestamp=stamp, frame_id="world", id="predicted",
-                                   cubes=_cubes(record.predicted_lo, record.predicted_hi, dims, ext, thick * 1.5, thick * 1.5, _color((0, 0, 0), 0.7))))
-        deletions = None if record.enc_lo is not None and record.enc_hi is not None else [fm.SceneEntityDeletion(timestamp=stamp, id="enclosures")]
-        self._ch_plan.log(fm.SceneUpdate(deletions=deletions, entities=ents), log_time=ns)
+        label = MODE_LABELS[record.mode]
+        mode_kv = [fm.KeyValuePair(key="mode", value=record.mode)]
+        # a step without a new plan may have no tube (only safety actions in force), a
+        # shorter one (a shifted plan), no enclosures, or no prediction (NaN): an entity
+        # with nothing to draw is deleted, so that the previous step's boxes do not linger
+        ents, deletions = [], []
+        tube = _cubes(record.tube_lo, record.tube_hi, dims, ext, thick, thick, _color(rgb, 0.5))
+        if tube:
+            ents.append(fm.SceneEntity(timestamp=stamp, frame_id="world", id="tube", cubes=tube, metadata=mode_kv,
+                                       texts=_label(record.tube_lo, record.tube_hi, dims, ext, 2 * thick, label, rgb)))
+        else:
+            deletions.append(fm.SceneEntityDeletion(timestamp=stamp, id="tube"))
+        enc = _cubes(record.enc_lo, record.enc_hi, dims, ext, thick / 2, thick / 2, _color(rgb, 0.15))
+        if enc:
+            ents.append(fm.SceneEntity(timestamp=stamp, frame_id="world", id="enclosures", cubes=enc, metadata=mode_kv))
+        else:
+            deletions.append(fm.SceneEntityDeletion(timestamp=stamp, id="enclosures"))
+        pred = _cubes(record.predicted_lo, record.predicted_hi, dims, ext, thick * 1.5, thick * 1.5, _color((0, 0, 0), 0.7))
+        if pred:
+            # with no tube drawn, the predicted box is what shows the mode (fallback)
+            texts = [] if tube else _label(record.predicted_lo, record.predicted_hi, dims, ext, 2 * thick, label, rgb)
+            ents.append(fm.SceneEntity(timestamp=stamp, frame_id="world", id="predicted", cubes=pred, metadata=mode_kv,
+                                       texts=texts))
+        else:
+            deletions.append(fm.SceneEntityDeletion(timestamp=stamp, id="predicted"))
+        self._ch_plan.log(fm.SceneUpdate(deletions=deletions or None, entities=ents), log_time=ns)
         # one entity per step (id path/<k>, from the previous step's end): Foxglove keeps
         # them all, so the message size does not grow with the run
         seg = np.asarray(record.plant_path, float)[:, dims]
@@ -369,18 +425,9 @@ class McapLogger:
         entity = fm.SceneEntity(timestamp=stamp, frame_id="world", id=f"path/{record.k}", lines=[line])
         self._ch_path.log(fm.SceneUpdate(entities=[entity]), log_time=ns)
         self._tf(t, np.asarray(record.x, float))
-        change = f"mode {self._mode} -> {record.mode}"
-        if record.mode != self._mode:
-            level = fm.LogLevel.Warning if record.mode == "fallback" else fm.LogLevel.Info
-            self._log(t, level, f"k={record.k}: {change}")
-            self._mode = record.mode
-        for ev in record.events:
-            if ev != change:  # the loop may report the mode change as an event too
-                self._log(t, fm.LogLevel.Info, f"k={record.k}: {ev}")
-        if not record.contained:
-            self._log(t, fm.LogLevel.Warning, f"k={record.k}: next state outside its predicted box")
-        if record.unsafe_hit:
-            self._log(t, fm.LogLevel.Error, f"k={record.k}: plant entered an unsafe box")
+        for line in step_log_lines(record, self._mode):
+            self._log(t, _LEVELS[line.level], line.text)
+        self._mode = record.mode
         if self.frames and record.frame is not None:
             if self._ch_cam is None:
                 self._ch_cam = fch.CompressedImageChannel(TOPICS["camera"], context=self._ctx)
@@ -403,9 +450,10 @@ class McapLogger:
             return
         self._ended = True
         try:
-            level = fm.LogLevel.Warning if summary.get("interrupted") else fm.LogLevel.Info
             if self.info is not None:
-                self._log(self._t_last, level, f"run ended: {json.dumps(codec.jsonable(summary))}")
+                prefix = "" if summary_safe(summary) else "UNSAFE: "
+                self._log(self._t_last, _LEVELS[summary_level(summary)],
+                          f"{prefix}run ended: {json.dumps(codec.jsonable(summary))}")
             self._writer.write_metadata("summary", {str(k): json.dumps(codec.jsonable(v)) for k, v in summary.items()} or {"empty": "true"})
         finally:
             self._writer.close()

@@ -25,7 +25,7 @@ from safemm.logging.mcap_log import TOPICS
 from safemm.logging.rerun_log import RerunLogger
 from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
 
-__all__ = ["replay", "read_run", "RecordedRun"]
+__all__ = ["replay", "read_run", "RecordedRun", "rebuilt_summary"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -172,17 +172,51 @@ def _summary(run: RecordedRun) -> dict:
                 out[k] = v
         out["rebuilt"] = False
     else:
-        recs = [r for r, _ in run.steps]
-        out = {
-            "steps": len(recs),
-            "interrupted": True,
-            "containment_rate": float(np.mean([r.contained for r in recs])) if recs else None,
-            "unsafe_hits": int(sum(r.unsafe_hit for r in recs)),
-            "modes": {m: sum(r.mode == m for r in recs) for m in MODES},
-            "rebuilt": True,
-        }
+        out = rebuilt_summary(run)
     out["truncated"] = run.truncated
     return out
+
+
+def _percentile(values: list[float], q: float) -> float:
+    v = [x for x in values if np.isfinite(x)]
+    return float(np.percentile(v, q)) if v else float("nan")
+
+
+def rebuilt_summary(run: RecordedRun) -> dict:
+    """A run summary with the loop's keys, rebuilt from the recorded steps (for a file
+    whose writer never wrote its ``summary``): ``interrupted`` and ``rebuilt`` are true,
+    ``reached_goal`` says whether the last recorded state lies in the goal box."""
+    recs = [r for r, _ in run.steps]
+    info = run.info
+    solve = [r.solve_time_s for r in recs if r.solver_status != "committed"]
+    unsafe = int(sum(bool(r.unsafe_hit) for r in recs))
+    last = recs[-1].x_next if recs else (info.x0 if info is not None else None)
+    reached = bool(info is not None and last is not None and info.goal.contains(np.asarray(last, float)))
+    return {
+        "scenario": info.scenario if info is not None else None,
+        "plant": info.plant if info is not None else None,
+        "system": info.system if info is not None else None,
+        "reached_goal": reached,
+        "safe": unsafe == 0,
+        "steps": len(recs),
+        "unsafe_entries": unsafe,
+        "band_violations": int(sum(bool(r.band_violation) for r in recs)),
+        "fallback_steps": int(sum(r.mode == "fallback" for r in recs)),
+        "return_certified_steps": int(sum(r.return_certified is True for r in recs)),
+        "modes": {m: int(sum(r.mode == m for r in recs)) for m in MODES},
+        "containment": {
+            "checked": int(sum(bool(r.containment_checked) for r in recs)),
+            "violations": int(sum(bool(r.containment_checked) and not r.contained for r in recs)),
+        },
+        "solve_time_s": {
+            "median": _percentile(solve, 50),
+            "p95": _percentile(solve, 95),
+            "max": float(max(solve)) if solve else float("nan"),
+        },
+        "final_state": None if last is None else [float(v) for v in np.asarray(last, float)],
+        "interrupted": True,
+        "rebuilt": True,
+    }
 
 
 def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream, *, disconnect: bool = True) -> dict:

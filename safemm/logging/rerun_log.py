@@ -7,16 +7,19 @@ Entity tree (``<plane>`` is e.g. ``X_Y`` or ``psi_v``)::
 
     scene/                   main plane (RunInfo.plane); planes/<plane>/ for the extra ones
         safe, goal, unsafe   static boxes (unsafe only where its projection is bounded)
-        tube                 the plan's boxes at every sub-step end, coloured by mode
+        tube                 the plan's boxes at every sub-step end, coloured and labelled
+                             by mode (cleared when the plan in force has none)
         enclosures           certified enclosures of the sub-steps (lighter)
-        predicted            box predicted for the next state
+        predicted            box predicted for the next state (cleared when there is
+                             none; labelled with the mode when no tube is drawn)
         path                 the plant's trajectory so far
         state                the plant's current state
     gp/<output>/...          1-D input: mean, band, bounds, truth, obs against the input
     gp/mean|sd|truth/...     2-D input: images over the grid with the observations
     series/state|input|telemetry/<name>   scalars
     camera                   MuJoCo frames (JPEG)
-    log/events, log/mode     text logs
+    log/events, log/mode     text logs (:mod:`safemm.logging.events`: band violations
+                             warn, unsafe entries are errors)
 
 2-D views in rerun are y-down; every 2-D position is logged with its *second coordinate
 negated* so that "up" is up in the viewer (image views keep pixel coordinates with the
@@ -35,9 +38,19 @@ import numpy as np
 import rerun as rr
 
 from safemm.box import Box
+from safemm.logging.events import (
+    ERROR,
+    INFO,
+    MODE_LABELS,
+    WARNING,
+    step_log_lines,
+    summary_level,
+    summary_safe,
+)
 from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
 
-__all__ = ["RerunLogger", "MODE_COLORS", "plane_path", "plane_extent", "colormap", "finite_for_drawing"]
+__all__ = ["RerunLogger", "MODE_COLORS", "MODE_LABELS", "plane_path", "plane_extent", "colormap", "finite_for_drawing",
+           "drawable_corners"]
 
 MODE_COLORS = {"goal": (40, 170, 70), "explore": (50, 110, 230), "fallback": (245, 140, 20)}
 """RGB of each mode (goal green, explore blue, fallback orange)."""
@@ -103,23 +116,85 @@ def _flip(p: np.ndarray) -> np.ndarray:
     return q
 
 
-def _boxes(lo: np.ndarray, hi: np.ndarray, dims: list[int], extent: Box | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``mins, sizes`` of boxes ``[lo, hi]`` (shape ``(B, n)``) on ``dims``, y flipped.
+def drawable_corners(lo, hi, dims: list[int], extent: Box | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Corners ``lo2, hi2`` (shape ``(B, 2)``) of the boxes ``[lo, hi]`` on ``dims`` that
+    can be drawn, shared by both loggers.
 
-    Infinite corners (free components, diverged rollouts) are drawn at ``extent``'s
-    border; finite corners are kept as they are.
+    ``lo``/``hi`` may be None (no box: empty result), one box ``(n,)``, or ``(B, n)`` with
+    any ``B >= 0`` (a shifted plan has fewer boxes than a full one). Infinite corners (free
+    components, diverged rollouts) are moved to ``extent``'s border; boxes with a NaN
+    corner on ``dims`` (no prediction) or with ``hi < lo`` are left out.
+
+    Raises
+    ------
+    ValueError
+        If ``lo`` and ``hi`` differ in shape, or have no column for one of ``dims``.
     """
-    lo2 = np.atleast_2d(lo)[:, dims].astype(float)
-    hi2 = np.atleast_2d(hi)[:, dims].astype(float)
+    if lo is None or hi is None:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    lo_a, hi_a = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    if lo_a.shape != hi_a.shape:
+        raise ValueError(f"box corners differ in shape: lo {lo_a.shape}, hi {hi_a.shape}")
+    if lo_a.size == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    lo_a, hi_a = np.atleast_2d(lo_a), np.atleast_2d(hi_a)
+    if lo_a.ndim != 2 or lo_a.shape[1] <= max(dims):
+        raise ValueError(f"boxes of shape {lo_a.shape} have no components {dims} to draw")
+    lo2, hi2 = lo_a[:, dims], hi_a[:, dims]
     if extent is not None:
         lo2 = finite_for_drawing(lo2, extent)
         hi2 = finite_for_drawing(hi2, extent)
+    with np.errstate(invalid="ignore"):
+        keep = np.all(np.isfinite(lo2) & np.isfinite(hi2) & (hi2 >= lo2), axis=1)
+    return lo2[keep], hi2[keep]
+
+
+def _boxes(lo: np.ndarray | None, hi: np.ndarray | None, dims: list[int], extent: Box | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``mins, sizes`` of the drawable boxes ``[lo, hi]`` on ``dims``, y flipped
+    (:func:`drawable_corners`: None gives no box, NaN boxes are left out, infinite corners
+    are drawn at ``extent``'s border, finite corners are kept as they are)."""
+    lo2, hi2 = drawable_corners(lo, hi, dims, extent)
     mins = np.stack([lo2[:, 0], -hi2[:, 1]], axis=1)
     return mins, hi2 - lo2
 
 
 def _rgba(rgb: tuple[int, int, int], alpha: int) -> tuple[int, int, int, int]:
     return (rgb[0], rgb[1], rgb[2], alpha)
+
+
+_LEVELS = {INFO: rr.TextLogLevel.INFO, WARNING: rr.TextLogLevel.WARN, ERROR: rr.TextLogLevel.ERROR}
+
+TELEMETRY_LABELS = {
+    "mode": f"mode ({', '.join(f'{i}={m}' for i, m in enumerate(MODES))})",
+    "solve_time_s": "planning time (s)",
+    "step_time_s": "step time (s)",
+    "contained": "next state in predicted box (0/1)",
+    "gp_size": "GP observations",
+    "cost": "cost",
+    "band_violation": "observation outside the GP band (0/1)",
+    "band_excess": "largest distance outside the GP band",
+    "return_certified": "plan ends in a certified return set (0/1)",
+}
+"""Series under ``series/telemetry`` and their legends."""
+
+
+def telemetry_scalars(record: StepRecord) -> dict[str, float]:
+    """The finite telemetry values of a step (``return_certified`` only when checked,
+    ``band_excess`` only when there was an observation)."""
+    out = {
+        "mode": float(MODES.index(record.mode)),
+        "solve_time_s": float(record.solve_time_s),
+        "step_time_s": float(record.step_time_s),
+        "contained": float(bool(record.contained)),
+        "gp_size": float(record.gp_size),
+        "cost": float(record.cost),
+        "band_violation": float(bool(record.band_violation)),
+    }
+    if record.band_excess is not None and np.size(record.band_excess):
+        out["band_excess"] = float(np.max(np.asarray(record.band_excess, dtype=float)))
+    if record.return_certified is not None:
+        out["return_certified"] = float(bool(record.return_certified))
+    return {k: v for k, v in out.items() if np.isfinite(v)}
 
 
 class RerunLogger:
@@ -153,6 +228,7 @@ class RerunLogger:
         self._paths: dict[tuple[int, int], list[np.ndarray]] = {}
         self._extents: dict[tuple[int, int], Box] = {}
         self._mode: str | None = None
+        self._last_time: tuple[int, float] | None = None  # (step, t) after the last step
         self._ended = False
 
     # -- helpers ---------------------------------------------------------------------------
@@ -186,10 +262,7 @@ class RerunLogger:
         for group, names, units in (("state", info.state_names, info.state_units), ("input", info.input_names, info.input_units)):
             for name, unit in zip(names, units):
                 rec.log(f"series/{group}/{name}", rr.SeriesLines(names=f"{name} ({unit})"), static=True)
-        for name, label in (("mode", f"mode ({', '.join(f'{i}={m}' for i, m in enumerate(MODES))})"),
-                            ("solve_time_s", "planning time (s)"), ("step_time_s", "step time (s)"),
-                            ("contained", "next state in predicted box (0/1)"), ("gp_size", "GP observations"),
-                            ("cost", "cost")):
+        for name, label in TELEMETRY_LABELS.items():
             rec.log(f"series/telemetry/{name}", rr.SeriesLines(names=label), static=True)
         rec.log("info", rr.TextDocument(_info_markdown(info), media_type=rr.MediaType.MARKDOWN), static=True)
         self._time(0, 0.0)
@@ -211,17 +284,31 @@ class RerunLogger:
         info, rec = self.info, self.rec
         self._time(record.k, record.t)
         color = MODE_COLORS[record.mode]
+        label = MODE_LABELS[record.mode]
         for plane in self._planes():
             dims, root, ext = list(plane), plane_path(info, plane), self._extents[plane]
+            # a step without a new plan may have no tube (only safety actions in force), a
+            # shorter one (a shifted plan), no enclosures, or no prediction (NaN): what is
+            # missing is cleared, so that the previous step's boxes do not linger
             m, s = _boxes(record.tube_lo, record.tube_hi, dims, ext)
-            rec.log(f"{root}/tube", rr.Boxes2D(mins=m, sizes=s, colors=_rgba(color, 255), radii=rr.Radius.ui_points(1.0), draw_order=12.0))
-            if record.enc_lo is not None and record.enc_hi is not None:
-                m, s = _boxes(record.enc_lo, record.enc_hi, dims, ext)
+            tube_drawn = len(m) > 0
+            if tube_drawn:
+                rec.log(f"{root}/tube", rr.Boxes2D(mins=m, sizes=s, colors=_rgba(color, 255), labels=label,
+                                                   radii=rr.Radius.ui_points(1.0), draw_order=12.0))
+            else:
+                rec.log(f"{root}/tube", rr.Clear(recursive=False))
+            m, s = _boxes(record.enc_lo, record.enc_hi, dims, ext)
+            if len(m):
                 rec.log(f"{root}/enclosures", rr.Boxes2D(mins=m, sizes=s, colors=_rgba(color, 70), radii=rr.Radius.ui_points(0.75), draw_order=11.0))
             else:
                 rec.log(f"{root}/enclosures", rr.Clear(recursive=False))
             m, s = _boxes(record.predicted_lo, record.predicted_hi, dims, ext)
-            rec.log(f"{root}/predicted", rr.Boxes2D(mins=m, sizes=s, colors=(0, 0, 0), radii=rr.Radius.ui_points(2.0), draw_order=13.0))
+            if len(m):
+                # with no tube drawn, the predicted box is what shows the mode (fallback)
+                rec.log(f"{root}/predicted", rr.Boxes2D(mins=m, sizes=s, colors=(0, 0, 0), labels=None if tube_drawn else label,
+                                                        radii=rr.Radius.ui_points(2.0), draw_order=13.0))
+            else:
+                rec.log(f"{root}/predicted", rr.Clear(recursive=False))
             seg = np.asarray(record.plant_path, float)[:, dims]
             self._paths[plane].append(seg)
             rec.log(f"{root}/path", rr.LineStrips2D([_flip(np.vstack(self._paths[plane]))], colors=PATH_COLOR, radii=rr.Radius.ui_points(2.0), draw_order=15.0))
@@ -230,32 +317,15 @@ class RerunLogger:
             rec.log(f"series/state/{name}", rr.Scalars(float(v)))
         for name, v in zip(info.input_names, np.asarray(record.u, float)):
             rec.log(f"series/input/{name}", rr.Scalars(float(v)))
-        tele = {
-            "mode": float(MODES.index(record.mode)),
-            "solve_time_s": record.solve_time_s,
-            "step_time_s": record.step_time_s,
-            "contained": float(bool(record.contained)),
-            "gp_size": float(record.gp_size),
-            "cost": record.cost,
-        }
-        for name, v in tele.items():
-            if np.isfinite(v):
-                rec.log(f"series/telemetry/{name}", rr.Scalars(float(v)))
-        change = f"mode {self._mode} -> {record.mode}"
-        if record.mode != self._mode:
-            level = rr.TextLogLevel.WARN if record.mode == "fallback" else rr.TextLogLevel.INFO
-            rec.log("log/mode", rr.TextLog(f"k={record.k}: {change}", level=level))
-            self._mode = record.mode
-        for ev in record.events:
-            if ev != change:  # the loop may report the mode change as an event too
-                rec.log("log/events", rr.TextLog(f"k={record.k}: {ev}", level=rr.TextLogLevel.INFO))
-        if not record.contained:
-            rec.log("log/events", rr.TextLog(f"k={record.k}: next state outside its predicted box", level=rr.TextLogLevel.WARN))
-        if record.unsafe_hit:
-            rec.log("log/events", rr.TextLog(f"k={record.k}: plant entered an unsafe box", level=rr.TextLogLevel.ERROR))
+        for name, v in telemetry_scalars(record).items():
+            rec.log(f"series/telemetry/{name}", rr.Scalars(v))
+        for line in step_log_lines(record, self._mode):
+            rec.log("log/mode" if line.kind == "mode" else "log/events", rr.TextLog(line.text, level=_LEVELS[line.level]))
+        self._mode = record.mode
         if self.frames and record.frame is not None:
             rec.log("camera", rr.Image(np.asarray(record.frame, dtype=np.uint8)).compress(jpeg_quality=80))
         self._time(record.k + 1, record.t + info.h)
+        self._last_time = (record.k + 1, record.t + info.h)
         for name, v in zip(info.state_names, np.asarray(record.x_next, float)):
             rec.log(f"series/state/{name}", rr.Scalars(float(v)))
         if gp is not None:
@@ -272,10 +342,15 @@ class RerunLogger:
         if self._ended:
             return
         self._ended = True
+        if self._last_time is not None:  # after the last state, also when frames came later
+            self._time(*self._last_time)
         lines = "\n".join(f"- **{k}**: {v}" for k, v in summary.items())
-        self.rec.log("summary", rr.TextDocument(f"# Run summary\n\n{lines}\n", media_type=rr.MediaType.MARKDOWN), static=True)
-        level = rr.TextLogLevel.WARN if summary.get("interrupted") else rr.TextLogLevel.INFO
-        self.rec.log("log/events", rr.TextLog(f"run ended: {summary}", level=level))
+        head = "# Run summary\n\n"
+        if not summary_safe(summary):
+            head += "**UNSAFE: the plant entered an unsafe box.**\n\n"
+        self.rec.log("summary", rr.TextDocument(f"{head}{lines}\n", media_type=rr.MediaType.MARKDOWN), static=True)
+        prefix = "" if summary_safe(summary) else "UNSAFE: "
+        self.rec.log("log/events", rr.TextLog(f"{prefix}run ended: {summary}", level=_LEVELS[summary_level(summary)]))
         try:
             # bounded: a --connect sink whose viewer never came up would block forever
             self.rec.flush(timeout_sec=self.flush_timeout_s)
@@ -352,5 +427,6 @@ def _info_markdown(info: RunInfo) -> str:
         f"# {info.scenario}\n\n- system: {info.system}, plant: {info.plant}\n- state: {states}\n- input: {inputs}\n"
         f"- h = {info.h:g} s, horizon D = {info.horizon}, {info.substeps} sub-steps\n- beta = {info.beta:g}\n\n"
         "2-D views: second coordinate drawn upwards (logged negated). Boxes: plan tube coloured by mode "
-        "(goal green, explore blue, fallback orange), certified enclosures lighter, predicted next box black.\n"
+        "(goal green, explore blue, fallback orange), certified enclosures lighter, predicted next box black. "
+        "Log: band violations are warnings, unsafe entries errors.\n"
     )
