@@ -36,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-record", action="store_true", help="do not re-run the worst episodes with recordings")
     r.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     r.add_argument("--no-progress", action="store_true", help="no progress line")
+    r.add_argument("--flush-every", type=float, default=5.0, metavar="S",
+                   help="write finished rows at least every S seconds (default 5)")
     rec = sub.add_parser("record", help="re-run episodes with .rrd and .mcap recordings")
     rec.add_argument("folder", type=Path, metavar="DIR")
     rec.add_argument("--episode", type=int, nargs="+", help="episode numbers (default: the worst)")
@@ -85,7 +87,7 @@ def _run(args) -> int:
               file=sys.stderr)
     run = run_campaign(spec, folder, address=args.address, workers=args.workers,
                        limit=args.limit, retry_errors=args.retry_errors,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, flush_every_s=args.flush_every)
     print(f"campaign {spec.name}: {run.ran} episodes run ({run.errors} errors, {run.retried} "
           f"retried) in {run.wall_s:.0f} s on {run.workers} workers; {run.remaining} remaining"
           + ("; INTERRUPTED, finished rows kept" if run.interrupted else ""))

@@ -156,10 +156,16 @@ class _Stop:
         self._old: dict = {}
 
     def __enter__(self) -> _Stop:
+        self.install()
+        return self
+
+    def install(self) -> None:
+        """(Re)install the handlers; called again after ``ray.init``, which installs its
+        own SIGTERM handler (one that exits at once)."""
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
+                old = signal.signal(sig, self._handle)
+                self._old.setdefault(sig, old)
 
     def _handle(self, signum, _frame) -> None:
         if self.flag and signum == signal.SIGINT:
@@ -274,6 +280,7 @@ def run_campaign(
 
 def _dispatch(spec, store, todo, run, stop, address, workers, progress, flush_every_s, emit):
     ray, owned = _init_ray(address, workers)
+    stop.install()
     from ray.exceptions import RayActorError, RayError, RayTaskError
 
     n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
