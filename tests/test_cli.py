@@ -1,5 +1,5 @@
 """The ``safemm`` command line: exit codes, one-line errors, summary JSON, replay, and a
-real run interrupted by SIGINT whose logs are still readable."""
+real run interrupted by SIGINT or SIGTERM whose logs are still readable."""
 
 import json
 import os
@@ -73,7 +73,8 @@ def test_user_scenario_file_runs(tmp_path, capsys):
     assert json.loads(out.read_text())["scenario"] == "mine"
 
 
-def test_sigint_mid_run_leaves_readable_logs(tmp_path):
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_mid_run_leaves_readable_logs(tmp_path, sig, status):
     from mcap.reader import make_reader
 
     rrd, mcap, js = tmp_path / "run.rrd", tmp_path / "run.mcap", tmp_path / "s.json"
@@ -86,10 +87,12 @@ def test_sigint_mid_run_leaves_readable_logs(tmp_path):
     deadline = time.time() + 120
     while time.time() < deadline and (not mcap.exists() or mcap.stat().st_size < 60_000):
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err.decode()
+    assert proc.poll() is None, "the run ended before the signal"
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == status, err.decode()
     assert json.loads(js.read_text())["interrupted"] is True
+    assert "INTERRUPTED" in out.decode() and "Traceback" not in err.decode()
     verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
                             capture_output=True, text=True)
     assert verify.returncode == 0, verify.stdout + verify.stderr
@@ -98,7 +101,8 @@ def test_sigint_mid_run_leaves_readable_logs(tmp_path):
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         n = sum(1 for _ in reader.iter_messages())
     assert n > 0
-    assert json.loads(meta["summary"]["json"] if "json" in meta["summary"] else json.dumps(meta["summary"]))
+    assert json.loads(meta["summary"]["interrupted"]) is True
+    assert json.loads(meta["summary"]["steps"]) == json.loads(js.read_text())["steps"] > 0
 
 
 def test_sim_scripts_entry_point(capsys):

@@ -26,10 +26,13 @@ simulation scripts, not for library code::
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import time
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
+from urllib.parse import quote
 
 import rerun as rr
 import rerun.blueprint as rrb
@@ -53,6 +56,9 @@ __all__ = [
     "start_rerun",
     "default_rrd_path",
     "default_mcap_path",
+    "unique_log_path",
+    "safe_file_stem",
+    "check_connect",
     "LOG_DIR",
 ]
 
@@ -64,16 +70,79 @@ def _stamp() -> str:
     return time.strftime("%Y%m%d-%H%M%S")
 
 
+def safe_file_stem(name: str) -> str:
+    """``name`` as a file name stem that stays in its folder: every character other than
+    letters, digits, ``.``, ``_`` and ``-`` becomes ``_`` and leading dots are dropped
+    (a scenario named ``../x`` is written as ``_x``, not outside ``logs/``)."""
+    if not isinstance(name, str):
+        raise TypeError(f"a file name stem must be a string, got {type(name).__name__}: {name!r}")
+    stem = re.sub(r"[^A-Za-z0-9._-]", "_", name).lstrip(".")
+    return stem or "run"
+
+
+def unique_log_path(name: str, suffix: str, folder: str | Path | None = None) -> Path:
+    """``<folder>/<name>-<timestamp><suffix>`` (folder :data:`LOG_DIR` by default, created),
+    reserved by creating it empty and exclusively: a second call in the same second, in
+    this process or another, gets ``-2``, ``-3``, ... appended instead of the same file.
+
+    Raises
+    ------
+    ValueError
+        If the folder cannot be created or written (the message names it).
+    """
+    base = Path(LOG_DIR if folder is None else folder)
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot create the log folder {base}: {exc.strerror or exc}") from None
+    stem = f"{safe_file_stem(name)}-{_stamp()}"
+    for i in range(1, 10_000):
+        path = base / (f"{stem}{suffix}" if i == 1 else f"{stem}-{i}{suffix}")
+        try:
+            os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise ValueError(f"cannot write in the log folder {base}: {exc.strerror or exc}") from None
+        return path
+    raise ValueError(f"no free log file name {stem}-N{suffix} in {base}")
+
+
 def default_rrd_path(app_id: str) -> Path:
-    """``logs/<app_id>-<timestamp>.rrd``; creates ``logs/``."""
-    LOG_DIR.mkdir(parents=True, exist_ok=True)
-    return LOG_DIR / f"{app_id}-{_stamp()}.rrd"
+    """``logs/<app_id>-<timestamp>.rrd``, unique and reserved (:func:`unique_log_path`)."""
+    return unique_log_path(app_id, ".rrd")
 
 
 def default_mcap_path(name: str) -> Path:
-    """``logs/<name>-<timestamp>.mcap``; creates ``logs/``."""
-    LOG_DIR.mkdir(parents=True, exist_ok=True)
-    return LOG_DIR / f"{name}-{_stamp()}.mcap"
+    """``logs/<name>-<timestamp>.mcap``, unique and reserved (:func:`unique_log_path`;
+    :class:`McapLogger` accepts the empty reserved file)."""
+    return unique_log_path(name, ".mcap")
+
+
+def check_connect(addr: str | None) -> None:
+    """Check a ``--connect`` address before a run starts (``None`` and ``"default"``, the
+    viewer's standard address, pass).
+
+    Raises
+    ------
+    ValueError
+        If rerun cannot parse ``addr`` as a viewer's gRPC URL; the message names it.
+    """
+    if addr is None or addr == "default":
+        return
+    if not isinstance(addr, str) or not addr.strip():
+        raise ValueError(f"--connect needs a rerun URL such as {DEFAULT_CONNECT}, got {addr!r}")
+    try:
+        rr.GrpcSink(addr)  # only parses the URL; connects when a recording uses it
+    except Exception as exc:
+        raise ValueError(f"--connect {addr!r} is not a rerun viewer URL (such as {DEFAULT_CONNECT}): {exc}") from None
+
+
+DEFAULT_CONNECT = "rerun+http://127.0.0.1:9876/proxy"
+"""The standard address of a running rerun viewer."""
+
+WEB_PORT = 9090
+"""Port of the web viewer served by ``--serve``."""
 
 
 class MultiLogger:
@@ -158,15 +227,24 @@ def start_rerun(args: argparse.Namespace, app_id: str, blueprint: rrb.BlueprintL
     -------
     rerun.RecordingStream
         The recording; ``args.rrd`` is set to the file written (the default path when
-        it was ``None``). With ``--serve``, give the logger ``disconnect_on_end=False``
-        (and :func:`replay` ``disconnect=False``) so that the viewer outlives the run.
+        it was ``None``). With ``--serve``, ``args.serve_grpc_url`` and
+        ``args.serve_web_url`` are set to the served addresses; give the logger
+        ``disconnect_on_end=False`` (and :func:`replay` ``disconnect=False``) so that
+        the viewer outlives the run.
+
+    Raises
+    ------
+    ValueError
+        If ``--connect`` is not a rerun URL (:func:`check_connect`).
     """
     if not isinstance(app_id, str) or not app_id:
         raise ValueError(f"app_id must be a non-empty string, got {app_id!r}")
     if args.serve:
         rec = rr.RecordingStream(app_id)
         url = rec.serve_grpc(default_blueprint=blueprint)
-        rr.serve_web_viewer(connect_to=url, open_browser=False)
+        rr.serve_web_viewer(connect_to=url, open_browser=False, web_port=WEB_PORT)
+        args.serve_grpc_url = url
+        args.serve_web_url = f"http://127.0.0.1:{WEB_PORT}/?url={quote(url, safe='')}"
         return rec
     sinks: list = []
     if not args.no_rrd:
@@ -175,6 +253,7 @@ def start_rerun(args: argparse.Namespace, app_id: str, blueprint: rrb.BlueprintL
         Path(args.rrd).parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(args.rrd)))
     if args.connect is not None:
+        check_connect(args.connect)
         sinks.append(rr.GrpcSink() if args.connect == "default" else rr.GrpcSink(args.connect))
     if not sinks:
         return rr.RecordingStream(app_id, default_enabled=False)

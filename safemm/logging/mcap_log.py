@@ -207,7 +207,9 @@ class McapLogger:
     Parameters
     ----------
     path : str, Path or binary file object
-        Destination; a path must not exist unless ``overwrite``; parent folders are created.
+        Destination; a path must not exist (or be an empty file, such as one reserved by
+        :func:`safemm.logging.default_mcap_path`) unless ``overwrite``; parent folders
+        are created.
     frames : bool
         Write the camera frames (JPEG, quality 80).
     overwrite : bool
@@ -216,14 +218,16 @@ class McapLogger:
     Raises
     ------
     FileExistsError
-        If ``path`` exists and ``overwrite`` is false.
+        If ``path`` exists, is not empty, and ``overwrite`` is false.
     """
 
     def __init__(self, path: str | Path | BinaryIO, frames: bool = True, overwrite: bool = False) -> None:
         if isinstance(path, (str, Path)):
             p = Path(path)
             if p.exists() and not overwrite:
-                raise FileExistsError(f"MCAP file already exists: {p} (pass overwrite=True to replace it)")
+                if not p.is_file() or p.stat().st_size > 0:
+                    raise FileExistsError(f"MCAP file already exists: {p} (pass overwrite=True to replace it)")
+                overwrite = True  # an empty file: a reserved name, nothing to lose
             p.parent.mkdir(parents=True, exist_ok=True)
             target: str | BinaryIO = str(p)
         elif hasattr(path, "write") and hasattr(path, "seek"):
