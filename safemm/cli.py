@@ -521,6 +521,10 @@ def _guarded(command) -> int:
         msg = " ".join(str(exc).split())
         print(f"safemm: error: {msg}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except _Terminated:  # outside the run (which handles its own): before or after it
+        return EXIT_TERMINATED
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -204,3 +204,28 @@ def test_serve_prints_the_viewer_url(tmp_path):
     assert "serving the recording: open http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F" in text, text
     assert "rerun --connect rerun+http://" in text
     assert proc.returncode == 0
+
+
+def test_replay_to_an_unwritable_rrd_fails_in_one_line(tmp_path, capsys):
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _fake_run import record_fake
+
+    mcap = tmp_path / "r.mcap"
+    record_fake("car", 2, None, mcap)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    assert main(["replay", str(mcap), "--rrd", str(blocker / "out.rrd")]) == 2
+    _one_line_error(capsys, "--rrd", str(blocker / "out.rrd"))
+
+
+def test_file_stems_and_connect_urls():
+    assert slog.safe_file_stem("../../x") == "_.._x" and "/" not in slog.safe_file_stem("a/b\\c d")
+    assert slog.safe_file_stem("...") == "run" and slog.safe_file_stem("quad_paper-2") == "quad_paper-2"
+    with pytest.raises(TypeError, match="string"):
+        slog.safe_file_stem(None)
+    slog.check_connect(None)
+    slog.check_connect("default")
+    slog.check_connect("rerun+http://127.0.0.1:9876/proxy")
+    for bad in ("not a url", "localhost:9876", "http://x", ""):
+        with pytest.raises(ValueError, match="--connect"):
+            slog.check_connect(bad)
