@@ -99,3 +99,37 @@ def test_conditions_split_by_terciles_of_what_varies():
 def test_report_of_an_empty_folder_is_an_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="holds no campaign results"):
         write_report(tmp_path)
+
+
+TINY = {"scenario": "car_paper",
+        "overrides": {"max_steps": 3, "planner": {"candidates": 32, "iterations": 2, "elite": 8,
+                                                  "polish_candidates": 64, "polish_iterations": 1}},
+        "campaign": {"name": "tiny", "episodes": 3, "seed": 2, "truth": {"kind": "gp_prior"},
+                     "obstacles": {"shift": 0.2}}}
+
+
+def test_worst_episode_is_re_run_with_recordings_that_reproduce_its_row(tmp_path):
+    from safemm.campaign.episodes import run_episode
+    from safemm.campaign.record import record_episodes
+    from safemm.logging import read_run
+
+    spec = spec_from_dict(TINY)
+    store = ResultStore(tmp_path)
+    store.bind(spec)
+    row = run_episode(spec, 1)
+    store.append([row])
+    [entry] = record_episodes(spec, tmp_path, [(1, "requested")], frames=False)
+    assert entry["reproduced"] is True and entry["status"] == "ok"
+    rrd, mcap = tmp_path / entry["rrd"], tmp_path / entry["mcap"]
+    assert rrd.stat().st_size > 0 and mcap.stat().st_size > 0
+    run = read_run(mcap)
+    assert len(run.steps) == row["steps"] == 3 and not run.truncated
+    # the shifted blocks are what the recording shows
+    shift = row["unsafe_shift"][:4]
+    assert list(run.info.unsafe[0].lo[:2]) == pytest.approx([0.5 + shift[0], 2.0 + shift[1]])
+    index = json.loads((store.recordings / "index.json").read_text())
+    assert index["1"]["reason"] == "requested"
+    # recorded already: not run again
+    stamp = mcap.stat().st_mtime_ns
+    again = record_episodes(spec, tmp_path, [(1, "requested")], frames=False)
+    assert again[0] == index["1"] and mcap.stat().st_mtime_ns == stamp

@@ -138,3 +138,15 @@ def test_obstacle_shifts_keep_start_and_goal_clear(name):
                 assert not (np.all(b.lo < clear.hi) and np.all(clear.lo < b.hi)), (i, k)
             assert isinstance(b, Box)
     assert moved_any.all()  # every box can move (away from the boxes it touches)
+
+
+@pytest.mark.parametrize("name", ["car_paper", "quad_paper", "car", "quad"])
+def test_builtin_campaign_specs_load_and_draw_valid_episodes(name):
+    from pathlib import Path
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "campaigns" / f"{name}.toml")
+    assert spec.name == name and spec.base.name == name and spec.truth.kind == "gp_prior"
+    assert spec.episodes >= (1000 if name.endswith("_paper") else 200)
+    for i in range(5):
+        scn = episode_scenario(spec, draw_params(spec, i))
+        assert spec.base.safe.contains(np.array(scn.x0))
