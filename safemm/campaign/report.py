@@ -158,10 +158,11 @@ def _plots(rows: list[dict], fig: dict, h: float | None) -> dict[str, str]:
         r = fig[k]
         ax.errorbar([100 * r["rate"]], [i], xerr=[[100 * (r["rate"] - r["lo"])], [100 * (r["hi"] - r["rate"])]],
                     fmt="o", color="C0", capsize=4)
-        ax.text(101, i, f"{r['k']}/{r['n']}  [{100 * r['lo']:.2f}, {100 * r['hi']:.2f}] %",
+        ax.text(106, i, f"{r['k']}/{r['n']}  [{100 * r['lo']:.2f}, {100 * r['hi']:.2f}] %",
                 va="center", fontsize=8)
+    ax.axvline(103, color="0.8", lw=0.8)
     ax.set_yticks(range(len(keys)), [lab for _, lab in keys])
-    ax.set_xlim(0, 140)
+    ax.set_xlim(0, 150)
     ax.set_xticks([0, 20, 40, 60, 80, 100])
     ax.set_xlabel("% of completed episodes (Clopper-Pearson 95 % interval)")
     ax.invert_yaxis()
