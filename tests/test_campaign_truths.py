@@ -106,3 +106,43 @@ def test_truth_from_data_errors_name_the_key(data, needle):
     with pytest.raises(TruthDataError) as err:
         truth_from_data(data, q=1, p=2)
     assert needle in str(err.value)
+
+
+def test_paint_ice_gives_the_mujoco_car_the_drawn_map():
+    from safemm.campaign.episodes import paint_ice
+    from safemm.plants import CarPlant
+
+    plant = CarPlant(0.5)
+    try:
+        g = gp_prior_truth(11, sigma_f=0.01, length_scale=1.5, lo=[-6.0, -10.0], hi=[11.0, 10.0],
+                           outputs=1, clip=(-0.5, 0.5))
+        painted = paint_ice(plant, g)
+        x0, y0, s, nx, ny = plant.grid
+        assert painted.shape == (nx, ny)
+        centres = np.array([[x0 + s * 10.5, y0 + s * 20.5], [x0 + s * 40.5, y0 + s * 3.5]])
+        assert np.allclose(plant.truth(centres), g(centres), atol=1e-12)
+        # a measurement anywhere on a patch is the patch centre's value
+        assert np.allclose(plant.observe_at(centres[0] + 0.1), g(centres[0]), atol=1e-12)
+        with pytest.raises(ValueError, match=r"g = 1\.2 >= 1 .*clip the truth"):
+            paint_ice(plant, GridTruth(([-6.0, 10.0], [-7.0, 7.0]), np.full((2, 2), 1.2)))
+    finally:
+        plant.close()
+
+
+def test_shifted_pillars_move_their_markers():
+    import mujoco
+
+    from safemm.campaign.episodes import draw_params, episode_plant, episode_scenario
+    from safemm.campaign.spec import spec_from_dict
+
+    spec = spec_from_dict({"scenario": "quad", "campaign": {"name": "q", "episodes": 1,
+                                                            "obstacles": {"shift": 0.3}}})
+    p = draw_params(spec, 0)
+    plant = episode_plant(spec, p, episode_scenario(spec, p))
+    try:
+        gid = mujoco.mj_name2id(plant.model, mujoco.mjtObj.mjOBJ_GEOM, "pillar_middle")
+        # scene: pillar_middle at (x, y, z) = (0, 0, 5.5); state (y, z) -> world (y, z)
+        assert plant.model.geom_pos[gid, 1:] == pytest.approx([p.unsafe_shift[2][0], 5.5 + p.unsafe_shift[2][2]])
+        assert p.unsafe_shift[2][0] != 0.0
+    finally:
+        plant.close()
