@@ -206,8 +206,8 @@ def _init_ray(address: str | None, workers: int | None):
            "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False,
               runtime_env={"env_vars": env})
-    if address is None:
-        ray.init(num_cpus=workers or os.cpu_count() or 1, **kw)
+    if address is None:  # "local": a new instance even if `ray start` left a cluster
+        ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, **kw)
     else:
         ray.init(address=address, **kw)
     return ray, True
