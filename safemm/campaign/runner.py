@@ -298,7 +298,14 @@ def _dispatch(spec, store, todo, run, stop, address, workers, progress, flush_ev
 
     def start(count):
         pending = [new_actor() for _ in range(count)]
-        infos = ray.get([a.info.remote() for _, a in pending])
+        try:
+            infos = ray.get([a.info.remote() for _, a in pending])
+        except RayError as exc:  # the warm-up failed: no episode could run either
+            for _, a in pending:
+                ray.kill(a, no_restart=True)
+            text = " ".join(str(exc).split())
+            raise RuntimeError(f"a campaign worker failed to start (warm-up of "
+                               f"{spec.base.name!r}): {text[-600:]}") from exc
         for (slot, a), info in zip(pending, infos):
             actors[slot] = (a, info["pid"])
             run.workers += 1
