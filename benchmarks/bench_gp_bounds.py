@@ -10,10 +10,11 @@ one output) with the case studies' hyper-parameters and 20/50/100/200 observatio
 
 * the median time per box of ``box_bounds`` in ``"certified"`` and ``"reference"`` mode,
   measured in the same run, and their ratio;
-* the median time of ``update`` with one new observation (incremental rebuild) and of a
-  full ``fit``;
+* the median time of ``update`` with one new observation (incremental: bordered factor,
+  node posterior, tables) and of a full ``fit``;
 * a sweep over the envelope's grid size: certified margin, tightness against the sampled
-  band extreme, and rebuild time (how the default ``cells`` was chosen).
+  band extreme, and update time (how the default ``cells`` was chosen; the per-update
+  cost at larger N is in ``benchmarks/bench_gp_update.py``).
 
 BLAS runs single-threaded (``--threads`` to change): the planner's calls are small and a
 two-thread BLAS on a shared two-core machine mostly spins.
@@ -100,7 +101,7 @@ def query_table(repeats, rng, quad_truth, car_truth):
 
 
 def rebuild_table(repeats, rng, quad_truth, car_truth):
-    print("\n## Rebuild time (median): update() with one observation vs a full fit()")
+    print("\n## Update time (median): update() with one observation vs a full fit()")
     print("| system | N | update ms | fit ms | ratio |")
     print("| --- | --- | --- | --- | --- |")
     for system, truth in (("quad", quad_truth), ("car", car_truth)):
@@ -108,7 +109,7 @@ def rebuild_table(repeats, rng, quad_truth, car_truth):
             params, z, w = data(system, n + 1, rng, truth)
             t_u = []
             for _ in range(repeats):
-                gp = GPLearner(**params).fit(z[:n], w[:n])
+                gp = GPLearner(**params, novelty=None).fit(z[:n], w[:n])  # keep it
                 t = time.perf_counter()
                 gp.update(z[n], w[n])
                 t_u.append(time.perf_counter() - t)
@@ -118,10 +119,11 @@ def rebuild_table(repeats, rng, quad_truth, car_truth):
 
 
 def cells_table(repeats, rng, quad_truth, car_truth):
-    print("\n## Envelope grid sweep at N = 100 and 200: margin, tightness, rebuild time")
+    print("\n## Envelope grid sweep at N = 100 and 200: margin, tightness, update time")
     print("| system | cells/axis | N | margin | gap median | gap max | update ms |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
-    sweeps = (("quad", quad_truth, (400, 1000, 2000, 4000)), ("car", car_truth, (60, 90, 120, 160)))
+    sweeps = (("quad", quad_truth, (100, 200, 400, 1000, 2000)),
+              ("car", car_truth, (20, 30, 40, 60, 120)))
     for system, truth, cells_list in sweeps:
         for n in (100, 200):
             params, z, w = data(system, n + 1, rng, truth)
@@ -138,7 +140,7 @@ def cells_table(repeats, rng, quad_truth, car_truth):
                 gp = GPLearner(**params, cells=cells).fit(z[:n], w[:n])
                 t_u = []
                 for _ in range(repeats):
-                    g = GPLearner(**params, cells=cells).fit(z[:n], w[:n])
+                    g = GPLearner(**params, cells=cells, novelty=None).fit(z[:n], w[:n])
                     t = time.perf_counter()
                     g.update(z[n], w[n])
                     t_u.append(time.perf_counter() - t)

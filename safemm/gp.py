@@ -11,13 +11,21 @@ and for a box ``B = [lo, hi]`` of GP inputs the embedding needs
 numbers for many boxes at once, in one of two modes:
 
 ``"certified"`` (default)
-    Sound by construction (relative to the band; derivation in :class:`GPLearner`): a
-    tabulated envelope with range-min / range-max sparse tables and a Lipschitz margin in
-    the kernel metric. O(1) per box.
+    Sound by construction (relative to the band; derivation in :class:`GPLearner`): the
+    band is evaluated exactly on a grid of nodes, and a box gets the extreme of the
+    band's piecewise-multilinear interpolant over it, widened by a second-order
+    interpolation margin in the kernel's RKHS. O(1) per box.
 ``"reference"``
     The reference code's grid sampling (``reference_points`` per axis inside the box,
     ``min(h-)`` and ``max(h+)``). Kept for replication only: it is **not** sound, it
     under-covers the band on a few per cent of random boxes.
+
+Learning is incremental: an observation extends the Cholesky factor and the posterior on
+the grid nodes in ``O(N^2 + N G)`` (no refit). A run of any length keeps a bounded cost
+per step by a data rule (observations the GP already predicts within its noise are
+skipped; at most ``max_obs`` are kept, the most redundant one is dropped), see
+:class:`GPLearner`. The bound is always computed from the posterior conditioned on the
+data actually kept.
 
 What the guarantee means
 ------------------------
@@ -36,10 +44,12 @@ prior mean; several outputs share inputs and kernel.
 from __future__ import annotations
 
 import itertools
+import math
 import numbers
 from typing import Any
 
 import numpy as np
+from numba import njit
 from scipy.linalg import LinAlgError, solve_triangular
 from sklearn.exceptions import NotFittedError
 from sklearn.gaussian_process import GaussianProcessRegressor
@@ -53,23 +63,36 @@ __all__ = ["GPLearner", "kernel_metric", "BOUND_MODES"]
 BOUND_MODES = ("certified", "reference")
 """Accepted values of ``GPLearner.mode`` and of ``box_bounds(..., mode=...)``."""
 
-_DEFAULT_CELLS = {1: 4000, 2: 120}
+_DEFAULT_CELLS = {1: 400, 2: 40}
 """Grid cells per axis of the certified envelope when ``cells=None``, by input dimension
-(chosen by measurement: see ``benchmarks/bench_gp_bounds.py``)."""
+(chosen by measurement: see ``benchmarks/bench_gp_bounds.py``; they divide the loop's
+default table cells, 2000 and 120, so :meth:`GPLearner.cell_bounds` serves those tables)."""
+
+_DEFAULT_MAX_OBS = 1000
+"""Default cap on the kept observations (see ``benchmarks/bench_gp_update.py``)."""
 
 _DEFAULT_SNAPSHOT = {1: 200, 2: 60}
 """Grid points per axis of :meth:`GPLearner.snapshot` by input dimension."""
 
 _RHO_SLACK = 1.0 + 1e-9
-"""Relative inflation of the covering radius: absorbs rounding in node positions."""
+"""Relative inflation of the cell size in the interpolation margin: absorbs rounding in
+node positions."""
 
 _NUM_SLACK = 1e-9
 """Absolute slack, in units of ``(|mu|_H + beta) sqrt(sigma_f)``, added to every certified
 margin: absorbs rounding in the tabulated posterior (the posterior sd near a data point is
-the square root of a small difference)."""
+the square root of a small difference) and in the interpolation weights."""
+
+_END_TOL = 1e-11
+"""Cells within which a grid node counts as a box end in a certified query (absorbs
+rounding in the box corners' grid coordinates)."""
 
 _CHUNK = 1 << 22
 """Largest kernel matrix (elements) formed at once when evaluating the posterior."""
+
+_SMALL_BATCH = 16
+"""Up to this many query points, :meth:`GPLearner.predict` solves with the compiled
+forward substitution; above it, with LAPACK on a contiguous copy of the factor."""
 
 
 def kernel_metric(r_scaled: Any, sigma_f: float) -> np.ndarray:
@@ -113,14 +136,148 @@ def _positive(value: Any, name: str, allow_zero: bool = False) -> float:
     return v
 
 
+# -- compiled triangular kernels on the row-major factor buffer -----------------------------
+# ``L`` is a (capacity, capacity) C-ordered buffer whose top-left n x n block holds the lower
+# Cholesky factor; rows are contiguous, so both solves stream rows.
+@njit(cache=True, fastmath=True)
+def _dot(a, b, n):  # pragma: no cover - compiled
+    s = 0.0
+    for j in range(n):
+        s += a[j] * b[j]
+    return s
+
+
+@njit(cache=True)
+def _forward(L, n, r, out):  # pragma: no cover - compiled
+    """``out[:n] = L[:n, :n]^-1 r[:n]``."""
+    for i in range(n):
+        out[i] = (r[i] - _dot(L[i], out, i)) / L[i, i]
+
+
+@njit(cache=True)
+def _forward_rows(L, n, R, out):  # pragma: no cover - compiled
+    """Row ``m`` of ``out`` is ``L[:n, :n]^-1 R[m, :n]``."""
+    for m in range(R.shape[0]):
+        o = out[m]
+        r = R[m]
+        for i in range(n):
+            o[i] = (r[i] - _dot(L[i], o, i)) / L[i, i]
+
+
+@njit(cache=True)
+def _backward(L, n, r, out):  # pragma: no cover - compiled
+    """``out[:n] = L[:n, :n]^-T r[:n]`` (column-oriented: streams rows of ``L``)."""
+    for i in range(n):
+        out[i] = r[i]
+    for j in range(n - 1, -1, -1):
+        a = out[j] / L[j, j]
+        out[j] = a
+        row = L[j]
+        for i in range(j):
+            out[i] -= a * row[i]
+
+
+@njit(cache=True)
+def _vt_times(V, n, b, out):  # pragma: no cover - compiled
+    """``out = V[:n].T @ b[:n]`` streaming the rows of ``V`` (no BLAS threads)."""
+    out[:] = 0.0
+    for i in range(n):
+        bi = b[i]
+        row = V[i]
+        for g in range(out.shape[0]):
+            out[g] += bi * row[g]
+
+
+@njit(cache=True)
+def _backward_rows(L, n, R, out):  # pragma: no cover - compiled
+    """Row ``m`` of ``out`` is ``L[:n, :n]^-T R[m, :n]`` (one pass over ``L``)."""
+    k = R.shape[0]
+    for m in range(k):
+        for i in range(n):
+            out[m, i] = R[m, i]
+    for j in range(n - 1, -1, -1):
+        row = L[j]
+        d = row[j]
+        for m in range(k):
+            o = out[m]
+            a = o[j] / d
+            o[j] = a
+            for i in range(j):
+                o[i] -= a * row[i]
+
+
+@njit(cache=True)
+def _remove_row(L, n, j, V, C):  # pragma: no cover - compiled
+    """Delete observation ``j`` from the factor of ``K + sigma_n^2 I`` and its solves.
+
+    Rows and columns after ``j`` move up by one; the trailing block gets the rank-one
+    update ``L22' L22'^T = L22 L22^T + x x^T`` (``x`` the old column ``j`` below the
+    diagonal) by Givens rotations, computed row by row. The same rotations act on the rows
+    of ``V = L^-1 K(Z, nodes)`` and ``C = L^-1 W`` (stacked with their row ``j``), so the
+    moved rows solve the new factor. Returns the rows left over, ``(e_V, e_C)``: the
+    posterior on the nodes changes by ``var += e_V^2``, ``mean -= e_V e_C'``.
+    """
+    m = n - j - 1
+    x = np.empty(m)
+    for k in range(m):
+        x[k] = L[j + 1 + k, j]
+    cs = np.empty(m)
+    sn = np.empty(m)
+    e = V[j].copy()
+    ec = C[j].copy()
+    g_n = V.shape[1]
+    p = C.shape[1]
+    for k in range(m):
+        i = j + 1 + k
+        row = L[i]
+        xi = x[k]
+        for t in range(k):
+            lv = row[j + 1 + t]
+            row[j + 1 + t] = cs[t] * lv + sn[t] * xi
+            xi = cs[t] * xi - sn[t] * lv
+        d = row[i]
+        r = math.hypot(d, xi)
+        c_ = d / r
+        s_ = xi / r
+        cs[k] = c_
+        sn[k] = s_
+        row[i] = r
+        dst = L[i - 1]
+        for t in range(j + 1, i + 1):
+            dst[t - 1] = row[t]
+        if j > 0:
+            for t in range(j):
+                dst[t] = row[t]
+        dst[i] = 0.0
+        vr = V[i]
+        vd = V[i - 1]
+        for g in range(g_n):
+            a = vr[g]
+            b = e[g]
+            vd[g] = c_ * a + s_ * b
+            e[g] = c_ * b - s_ * a
+        cr = C[i]
+        cd = C[i - 1]
+        for o in range(p):
+            a = cr[o]
+            b = ec[o]
+            cd[o] = c_ * a + s_ * b
+            ec[o] = c_ * b - s_ * a
+    for t in range(n):
+        L[n - 1, t] = 0.0
+    return e, ec
+
+
 class GPLearner:
     """GP regression of ``w = g(z)`` with certified and reference box bounds.
 
     Follows scikit-learn's estimator manners: ``__init__`` only stores its arguments
     (checked at :meth:`fit`), learned state ends with ``_``, :meth:`fit` and
-    :meth:`update` return ``self``. Predictions come from a wrapped
-    :class:`sklearn.gaussian_process.GaussianProcessRegressor`; the envelope tables use
-    an own Cholesky cache that agrees with it to rounding.
+    :meth:`update` return ``self``. The posterior comes from an own Cholesky factor that
+    :meth:`update` extends (or, under the data rule, shrinks) in ``O(N^2 + N G)``;
+    scikit-learn's :class:`~sklearn.gaussian_process.GaussianProcessRegressor` on the same
+    data agrees with it to rounding (``gpr_``, fitted on demand) and maximises the marginal
+    likelihood when ``fit_hyperparameters`` is True.
 
     Parameters
     ----------
@@ -138,8 +295,9 @@ class GPLearner:
         dimension ``q``. Inputs outside are fine; boxes reaching outside get the global
         fallback bound.
     cells : int, sequence of int (length q) or None
-        Grid cells per axis of the certified envelope; ``None`` picks 4000 in 1-D and 120
-        per axis in 2-D (chosen by measurement).
+        Grid cells per axis of the certified envelope (the posterior is kept exactly on
+        its ``G = prod(cells + 1)`` nodes, at ``O(N G)`` per update); ``None`` picks 400 in
+        1-D and 40 per axis in 2-D (chosen by measurement).
     mode : {"certified", "reference"}
         Default mode of :meth:`box_bounds`.
     reference_points : int, default 12
@@ -147,67 +305,112 @@ class GPLearner:
         endpoints included).
     fit_hyperparameters : bool, default False
         If True, maximise the marginal likelihood over ``sigma_f`` and ``length_scale``
-        (``sigma_n`` stays fixed) at every :meth:`fit` / :meth:`update`; the values used
-        are in ``sigma_f_`` and ``length_scale_``.
+        (``sigma_n`` stays fixed) with scikit-learn at every :meth:`fit` / :meth:`update`
+        and rebuild the factor from scratch (``O(N^3)``: not for real-time loops); the
+        values used are in ``sigma_f_`` and ``length_scale_``.
+    max_obs : int or None, default 1000
+        Most observations kept (the data rule below); None keeps every one. :meth:`fit`
+        refuses more.
+    novelty : float or None, default 1.0
+        Skip threshold of the data rule, in units of ``sigma_n`` (None: never skip).
 
     Attributes
     ----------
     n_obs_ : int
-        Number of observations.
+        Number of observations kept (the posterior is conditioned on exactly these).
+    n_seen_, n_skipped_, n_dropped_ : int
+        Observations passed to :meth:`fit` and :meth:`update` since the last fit, those
+        the data rule skipped, and those it dropped to stay within ``max_obs``.
     Z_ : ndarray, shape (N, q)
-        Observation inputs.
+        Inputs of the kept observations (a read-only view).
     W_ : ndarray, shape (N, p)
-        Observed values.
+        Their observed values (a read-only view).
     rkhs_norm_ : ndarray, shape (p,)
         ``|mu|_H = sqrt(alpha' K alpha)`` of each output's posterior mean.
     sigma_f_, length_scale_ : float, ndarray (q,)
         Kernel hyper-parameters in use.
+    interpolation_error_ : float
+        ``E``: bound on ``|phi(z) - I phi(z)|_H`` over the envelope's cells (step 4 below).
     margin_ : ndarray, shape (p,)
-        Certified Lipschitz margin ``(|mu|_H + beta) d_k(rho)`` (plus rounding slack).
+        Certified margin ``(|mu|_H + beta) E`` (plus rounding slack).
     fallback_ : ndarray, shape (p,)
         Global bound ``(|mu|_H + beta) sqrt(sigma_f)`` on ``|h-|`` and ``|h+|``.
     grid_shape_ : tuple of int
         Nodes per axis of the envelope grid (``cells + 1``).
     covering_radius_ : float
-        ``rho``: length-scale-normalised distance within which every point of the domain
-        has a grid node (half the cell diagonal, slightly inflated for rounding).
+        Half the cell diagonal in length-scale units (every point of the domain has a
+        node within it); informational.
     gpr_ : GaussianProcessRegressor
-        The fitted scikit-learn model behind :meth:`predict`.
+        scikit-learn's model of the kept data with the hyper-parameters in use (fitted on
+        first access after a change; the optimised model when ``fit_hyperparameters``).
 
     Notes
     -----
-    **Why the certified bound is sound.** Let ``H`` be the kernel's RKHS and
-    ``d_k(a, b) = |k(a, .) - k(b, .)|_H = sqrt(2 sigma_f (1 - exp(-r^2 / 2)))`` with ``r``
-    the length-scale-normalised distance of ``a`` and ``b``.
+    **Why the certified bound is sound.** Let ``H`` be the kernel's RKHS,
+    ``phi(z) = k(z, .)`` and ``d_k(a, b) = |phi(a) - phi(b)|_H = sqrt(2 sigma_f (1 -
+    exp(-r^2 / 2)))`` with ``r`` the length-scale-normalised distance of ``a`` and ``b``.
 
     1. The posterior mean ``mu = sum_i alpha_i k(z_i, .)``, ``alpha = (K + sigma_n^2 I)^-1 W``,
-       lies in ``H`` with ``|mu|_H^2 = alpha' K alpha`` (noise-free ``K``). By the reproducing
-       property and Cauchy-Schwarz, ``|mu(a) - mu(b)| = |<mu, k(a, .) - k(b, .)>_H|
-       <= |mu|_H d_k(a, b)``.
+       lies in ``H`` with ``|mu|_H^2 = alpha' K alpha`` (noise-free ``K``), and
+       ``mu(z) = <mu, phi(z)>_H`` is linear in ``phi(z)``: ``|<mu, e>| <= |mu|_H |e|_H``.
     2. The posterior sd is the norm of a projection residual, with noise too: in
-       ``H x R^N`` put ``phi(z) = (k(z, .), 0)`` and ``psi_i = (k(z_i, .), sigma_n e_i)``; then
-       ``<psi_i, psi_j> = K_ij + sigma_n^2 delta_ij``, ``<phi(z), psi_i> = k(z, z_i)`` and
-       ``sd(z) = |(I - P) phi(z)|`` with ``P`` the projection on ``span(psi)``. Since
-       ``I - P`` is a contraction, the reverse triangle inequality gives
-       ``|sd(a) - sd(b)| <= |phi(a) - phi(b)| = d_k(a, b)``.
-    3. Hence ``h-`` and ``h+`` are ``(|mu|_H + beta)``-Lipschitz in ``d_k``.
-    4. At every (re)build, ``h-`` and ``h+`` are evaluated on the uniform grid of
-       ``cells + 1`` nodes per axis over the domain, and range-min (range-max) sparse
-       tables are built over them, so the min (max) over any axis-aligned block of nodes
-       is two (four, in 2-D) look-ups.
-    5. For a box, take the block of nodes from ``floor`` of its (domain-clipped) lower
-       corner to ``ceil`` of its upper corner, in grid units. Every point ``z`` of the box
-       inside the domain has a node of that block within half a cell on each axis, i.e.
-       within normalised distance ``rho = |h / (2 l)|`` (half a cell in 1-D, half the cell
-       diagonal in 2-D), so ``d_k(z, node) <= d_k(rho)`` and
-       ``h-(z) >= min_block h- - (|mu|_H + beta) d_k(rho)`` (likewise for ``h+``).
-    6. Outside the domain, ``|mu(z)| = |<mu, k(z, .)>_H| <= |mu|_H sqrt(sigma_f)`` and
+       ``H x R^N`` put ``Phi(z) = (phi(z), 0)`` and ``psi_i = (phi(z_i), sigma_n e_i)``;
+       then ``<psi_i, psi_j> = K_ij + sigma_n^2 delta_ij``, ``<Phi(z), psi_i> = k(z, z_i)``
+       and ``sd(z) = |(I - P) Phi(z)|`` with ``P`` the projection on ``span(psi)``;
+       ``I - P`` is a contraction.
+    3. On a cell of the grid with corners ``c`` and multilinear weights ``w_c(z) >= 0``
+       (summing to 1), let ``I phi(z) = sum_c w_c phi(c)`` and ``e(z) = phi(z) - I phi(z)``.
+       Then ``mu(z) = sum_c w_c mu(c) + <mu, e(z)>`` and, by the triangle inequality,
+       ``sd(z) <= sum_c w_c sd(c) + |e(z)|``. Hence, with ``I h`` the multilinear
+       interpolant of the node values, ``h-(z) >= I h-(z) - (|mu|_H + beta) |e(z)|`` and
+       ``h+(z) <= I h+(z) + (|mu|_H + beta) |e(z)|``.
+    4. ``|e(z)| <= E``: for the linear interpolant of the ``H``-valued map ``phi`` along one
+       axis of cell width ``h_a``, ``|e| <= h_a^2 / 8 sup |d^2 phi / dz_a^2|_H`` (apply the
+       scalar error bound to ``<u, phi>`` for the unit ``u`` along ``e``), and
+       ``|d^2 phi / dz_a^2|_H^2 = d^4 k / dz_a^2 dz'_a^2 |_(z = z') = 3 sigma_f / l_a^4``;
+       in 2-D the tensor-product interpolant adds the two axes' errors. So
+       ``E = sqrt(3 sigma_f) / 8 sum_a (h_a / l_a)^2`` (second order in the cell size), or
+       ``d_k`` of the cell diagonal if smaller (``|e| <= sum_c w_c d_k(z, c)``).
+    5. At every change of the data, ``h-`` and ``h+`` are known exactly at the
+       ``cells + 1`` nodes per axis (the posterior on the nodes is updated with the
+       factor), and range-min (range-max) sparse tables are built over them. For a box, the
+       extreme of the piecewise-multilinear interpolant over it is attained on the
+       product of the per-axis sets {box ends, nodes strictly inside}; grouping those
+       points by the axes at a box end bounds it with 25 block look-ups in 2-D (5 in 1-D):
+       the interior block, the edges as weighted sums of two node-row blocks, the corners
+       as bilinear interpolation. The certified bound is that minus (plus) ``margin_``.
+    6. Outside the domain, ``|mu(z)| = |<mu, phi(z)>_H| <= |mu|_H sqrt(sigma_f)`` and
        ``0 <= sd(z) <= sqrt(sigma_f)``, so ``-fallback_ <= h- <= h+ <= fallback_``. A box
        reaching outside the domain (infinite corners included) gets the min (max) of its
-       in-domain table bound and this fallback, which is sound for the whole box.
+       in-domain bound and this fallback, which is sound for the whole box.
 
     A tiny rounding slack is added to the margin (``1e-9`` relative to the fallback and
-    ``1e-9`` relative on ``rho``).
+    ``1e-9`` relative on the cell size).
+
+    **Incremental updates.** The learner keeps the lower Cholesky factor ``L`` of
+    ``K + sigma_n^2 I``, ``C = L^-1 W``, ``V = L^-1 K(Z, nodes)`` and the posterior on the
+    nodes. A new observation borders ``L`` with ``b = L^-1 k(Z, z)`` and appends a row to
+    ``C`` and ``V`` (``O(N^2 + N G)``); dropping observation ``j`` moves the rows after it
+    up and re-triangularises the trailing block with Givens rotations that also act on
+    the rows of ``C`` and ``V`` (``O(N^2 + N G)``). Nothing is refitted.
+
+    **The data rule (bounded cost per step).** :meth:`update` handles each observation
+    ``(z, w)`` in turn, with ``sd(z)`` and ``mu(z)`` of the current posterior:
+
+    * *skip* it when the GP already predicts it within its noise: ``sd(z) <= novelty
+      sigma_n`` and ``|w - mu(z)| <= beta sqrt(sd(z)^2 + sigma_n^2)`` in every output
+      (it would shrink no variance by more than a factor ``1 / (1 + novelty^2)`` and
+      moves the mean by less than ``beta`` of its predictive sd);
+    * otherwise keep it; when that would make ``max_obs + 1`` observations, drop the most
+      redundant of them, the one with the smallest leave-one-out predictive variance
+      ``1 / [(K + sigma_n^2 I)^-1]_jj`` (the newcomer itself, i.e. skip it, if that is
+      the one).
+
+    So ``N <= max_obs`` always and an update costs at most ``O(max_obs^2 + max_obs G)``.
+    The rule only chooses *which* data the GP is conditioned on: the posterior, the band
+    and every certified bound are those of the GP conditioned on exactly ``Z_``, ``W_``
+    (the same as a fresh fit on them), so the soundness above holds unchanged; what the
+    rule gives up is some shrinkage of the band (fewer data), never its enclosure.
     """
 
     def __init__(
@@ -223,6 +426,8 @@ class GPLearner:
         mode: str = "certified",
         reference_points: int = 12,
         fit_hyperparameters: bool = False,
+        max_obs: int | None = _DEFAULT_MAX_OBS,
+        novelty: float | None = 1.0,
     ) -> None:
         self.sigma_f = sigma_f
         self.length_scale = length_scale
@@ -234,6 +439,8 @@ class GPLearner:
         self.mode = mode
         self.reference_points = reference_points
         self.fit_hyperparameters = fit_hyperparameters
+        self.max_obs = max_obs
+        self.novelty = novelty
 
     # -- parameter and data checks -------------------------------------------------------
     def _check_params(self) -> None:
@@ -290,7 +497,17 @@ class GPLearner:
             raise TypeError(
                 f"fit_hyperparameters must be a bool, got {self.fit_hyperparameters!r}"
             )
+        mo = self.max_obs
+        if mo is not None and (
+            isinstance(mo, bool) or not isinstance(mo, numbers.Integral) or mo < 1
+        ):
+            raise ValueError(f"max_obs must be None or an int >= 1, got {mo!r}")
+        nov = self.novelty
+        if nov is not None:
+            nov = _positive(nov, "novelty", allow_zero=True)
         self._sn = sigma_n
+        self._max_obs = None if mo is None else int(mo)
+        self._novelty = nov
         self._beta = beta
         self._dlo = dlo
         self._dhi = dhi
@@ -342,9 +559,10 @@ class GPLearner:
         if not hasattr(self, "n_obs_"):
             raise NotFittedError("this GPLearner has no data yet; call fit(Z, W) first")
 
+
     # -- learning ------------------------------------------------------------------------
     def fit(self, Z: Any, W: Any) -> GPLearner:
-        """Replace the data and rebuild every cache.
+        """Replace the data and rebuild every cache (no data rule: all rows are kept).
 
         Parameters
         ----------
@@ -357,22 +575,44 @@ class GPLearner:
         -------
         GPLearner
             ``self``.
+
+        Raises
+        ------
+        ValueError
+            On bad shapes or values, more than ``max_obs`` rows, or a kernel matrix that is
+            not positive definite.
         """
         self._check_params()
         Z, W = self._check_data(Z, W)
-        self._rebuild(Z.copy(), W.copy())
+        if self._max_obs is not None and Z.shape[0] > self._max_obs:
+            raise ValueError(
+                f"fit got {Z.shape[0]} observations, more than max_obs={self._max_obs}; "
+                f"raise max_obs (or pass None) or feed the rest through update()"
+            )
+        self.n_seen_ = int(Z.shape[0])
+        self.n_skipped_ = 0
+        self.n_dropped_ = 0
+        self._rebuild(Z, W)
         return self
 
     def update(self, z: Any, w: Any) -> GPLearner:
-        """Append one observation ``z (q,)``, ``w (p,)`` or many ``(N, q)``, ``(N, p)``.
+        """Add one observation ``z (q,)``, ``w (p,)`` or many ``(N, q)``, ``(N, p)``.
 
-        Without prior data this is :meth:`fit`. The kernel hyper-parameters are re-fitted
-        only when ``fit_hyperparameters`` is True.
+        Each observation goes through the data rule (class docstring): it is skipped when
+        the GP already predicts it within its noise, and at ``max_obs`` observations the
+        most redundant one is dropped. Without prior data this is :meth:`fit`. The kernel
+        hyper-parameters are re-fitted only when ``fit_hyperparameters`` is True.
 
         Returns
         -------
         GPLearner
             ``self``.
+
+        Raises
+        ------
+        ValueError
+            On bad shapes or values, or when the bordered kernel matrix is not positive
+            definite to working precision.
         """
         fitted = hasattr(self, "n_obs_")
         if not fitted:
@@ -385,7 +625,7 @@ class GPLearner:
                     f"a single observation z must have q={self._q} components, got shape "
                     f"{z_a.shape}"
                 )
-            if w_a.ndim > 1 or (fitted and w_a.size != self.W_.shape[1]):
+            if w_a.ndim > 1 or (fitted and w_a.size != self._p):
                 raise ValueError(
                     f"a single observation w must be a vector of p outputs, got shape "
                     f"{w_a.shape}"
@@ -394,128 +634,247 @@ class GPLearner:
             w_a = w_a.reshape(1, -1)
         Z, W = self._check_data(z_a, w_a)
         if not fitted:
-            self._rebuild(Z.copy(), W.copy())
-            return self
-        if W.shape[1] != self.W_.shape[1]:
-            raise ValueError(
-                f"W must have p={self.W_.shape[1]} columns like the data, got {W.shape}"
-            )
-        self._rebuild(np.vstack([self.Z_, Z]), np.vstack([self.W_, W]), self.n_obs_)
+            return self.fit(Z, W)
+        if W.shape[1] != self._p:
+            raise ValueError(f"W must have p={self._p} columns like the data, got {W.shape}")
+        changed = False
+        for i in range(Z.shape[0]):
+            changed |= self._add(Z[i], W[i])
+        if changed and self.fit_hyperparameters:
+            self._rebuild(self.Z_.copy(), self.W_.copy())
+        elif changed:
+            self._finish()
         return self
 
-    def _rebuild(self, Z: np.ndarray, W: np.ndarray, n_old: int = 0) -> None:
-        """Fit scikit-learn, the Cholesky cache and the certified envelope tables.
+    # -- kept data -----------------------------------------------------------------------
+    @property
+    def Z_(self) -> np.ndarray:
+        """Inputs of the kept observations, shape ``(N, q)`` (read-only view)."""
+        v = self._Zb[: self._n]
+        v.flags.writeable = False
+        return v
 
-        With ``n_old > 0`` and fixed hyper-parameters, the first ``n_old`` rows of ``Z``
-        are the current data: the Cholesky factor and the grid's triangular solves are
-        extended by the new rows (``O(N M G)`` for ``M`` new points on ``G`` nodes)
-        instead of recomputed (``O(N^2 G)``).
-        """
+    @property
+    def W_(self) -> np.ndarray:
+        """Values of the kept observations, shape ``(N, p)`` (read-only view)."""
+        v = self._Wb[: self._n]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def gpr_(self) -> GaussianProcessRegressor:
+        """scikit-learn's regressor of the kept data (fitted on first access)."""
+        self._check_fitted()
+        if self._gpr is None:
+            self._gpr = self._sklearn(optimise=False).fit(self.Z_, self.W_)
+        return self._gpr
+
+    def _sklearn(self, optimise: bool) -> GaussianProcessRegressor:
+        ls = self.length_scale_ if self._q > 1 else float(self.length_scale_[0])
+        if optimise:
+            kernel = ConstantKernel(self.sigma_f_, (1e-6, 1e6)) * RBF(ls, (1e-3, 1e3))
+            return GaussianProcessRegressor(kernel=kernel, alpha=self._sn**2, normalize_y=False)
+        kernel = ConstantKernel(self.sigma_f_, "fixed") * RBF(ls, "fixed")
+        return GaussianProcessRegressor(
+            kernel=kernel, alpha=self._sn**2, optimizer=None, normalize_y=False
+        )
+
+    def _not_pd(self, n: int, detail: str = "") -> ValueError:
+        return ValueError(
+            f"the kernel matrix of {n} observations is not positive definite with "
+            f"sigma_n={self._sn}{detail}; increase sigma_n or remove duplicate inputs"
+        )
+
+    def _rebuild(self, Z: np.ndarray, W: np.ndarray) -> None:
+        """Factor, node posterior and envelope from scratch (after the optional
+        scikit-learn hyper-parameter fit)."""
+        self._gpr = None
         if self.fit_hyperparameters:
-            kernel = ConstantKernel(self.sigma_f_, (1e-6, 1e6)) * RBF(
-                self.length_scale_ if self._q > 1 else float(self.length_scale_[0]),
-                (1e-3, 1e3),
-            )
-            gpr = GaussianProcessRegressor(kernel=kernel, alpha=self._sn**2, normalize_y=False)
-        else:
-            kernel = ConstantKernel(self.sigma_f_, "fixed") * RBF(
-                self.length_scale_ if self._q > 1 else float(self.length_scale_[0]), "fixed"
-            )
-            gpr = GaussianProcessRegressor(
-                kernel=kernel, alpha=self._sn**2, optimizer=None, normalize_y=False
-            )
-        try:
-            gpr.fit(Z, W)
-        except (LinAlgError, np.linalg.LinAlgError) as exc:
-            raise ValueError(
-                f"the kernel matrix of {Z.shape[0]} observations is not positive definite "
-                f"with sigma_n={self._sn}; increase sigma_n or remove duplicate inputs"
-            ) from exc
-        if self.fit_hyperparameters:
+            gpr = self._sklearn(optimise=True)
+            try:
+                gpr.fit(Z, W)
+            except (LinAlgError, np.linalg.LinAlgError) as exc:
+                raise self._not_pd(Z.shape[0]) from exc
             self.sigma_f_ = float(gpr.kernel_.k1.constant_value)
             self.length_scale_ = np.broadcast_to(
                 np.asarray(gpr.kernel_.k2.length_scale, dtype=float), (self._q,)
             ).copy()
+            self._gpr = gpr
         sf, ls, sn2 = self.sigma_f_, self.length_scale_, self._sn**2
-        n = Z.shape[0]
+        n, p = W.shape
+        self._setup_grid()
         try:
-            if n_old > 0 and not self.fit_hyperparameters:
-                # bordered Cholesky: [[L, 0], [b', L22]] with b = L^-1 K12
-                L_old = self._L
-                k12 = _rbf(Z[:n_old], Z[n_old:], sf, ls)
-                b = solve_triangular(L_old, k12, lower=True)
-                s22 = _rbf(Z[n_old:], Z[n_old:], sf, ls) + sn2 * np.eye(n - n_old) - b.T @ b
-                l22 = np.linalg.cholesky(s22)
-                L = np.zeros((n, n))
-                L[:n_old, :n_old] = L_old
-                L[n_old:, :n_old] = b.T
-                L[n_old:, n_old:] = l22
-                v_old = self._V[:n_old]
-                rhs = _rbf(Z[n_old:], self._grid, sf, ls) - b.T @ v_old
-                self._V_append(solve_triangular(l22, rhs, lower=True))
-            else:
-                L = np.linalg.cholesky(_rbf(Z, Z, sf, ls) + sn2 * np.eye(n))
-                self._setup_grid()
-                self._V_buf = np.empty((0, self._grid.shape[0]))
-                self._V_n = 0
-                self._V_append(
-                    solve_triangular(L, _rbf(Z, self._grid, sf, ls), lower=True)
-                )
+            L = np.linalg.cholesky(_rbf(Z, Z, sf, ls) + sn2 * np.eye(n))
         except np.linalg.LinAlgError as exc:
-            raise ValueError(
-                f"the kernel matrix of {n} observations is not positive definite with "
-                f"sigma_n={self._sn}; increase sigma_n or remove duplicate inputs"
-            ) from exc
-        c = solve_triangular(L, W, lower=True)
-        alpha = solve_triangular(L.T, c, lower=False)
-        norm2 = np.einsum("ip,ip->p", alpha, _rbf(Z, Z, sf, ls) @ alpha)
-        self.gpr_ = gpr
-        self.Z_ = Z
-        self.W_ = W
+            raise self._not_pd(n) from exc
+        V = solve_triangular(L, _rbf(Z, self._grid, sf, ls), lower=True, check_finite=False)
+        C = solve_triangular(L, W, lower=True, check_finite=False)
+        Linv = solve_triangular(L, np.eye(n), lower=True, check_finite=False)
+        limit = None if self._max_obs is None else self._max_obs + 1
+        cap = max(16, n + n // 2) if limit is None else min(limit, max(16, n + n // 2))
+        self._p = p
+        self._cap = 0
+        self._n = 0
+        self._alloc(cap)
+        self._L[:n, :n] = L
+        self._Vb[:n] = V
+        self._Cb[:n] = C
+        self._Zb[:n] = Z
+        self._Wb[:n] = W
+        self._D[:n] = np.einsum("ij,ij->j", Linv, Linv)  # diag((K + sn^2 I)^-1)
+        self._n = n
+        self._gmean = V.T @ C
+        self._gvar = sf - np.einsum("ij,ij->j", V, V)
+        self._finish(fresh_alpha=True)
+
+    def _alloc(self, cap: int) -> None:
+        """(Re)allocate the buffers for ``cap`` observations, keeping the first ``_n``."""
+        n, g_n = self._n, self._grid.shape[0]
+        old = None if self._cap == 0 else (self._L, self._Vb, self._Cb, self._Zb, self._Wb,
+                                           self._D)
+        self._L = np.zeros((cap, cap))
+        self._Vb = np.empty((cap, g_n))
+        self._Cb = np.empty((cap, self._p))
+        self._Zb = np.empty((cap, self._q))
+        self._Wb = np.empty((cap, self._p))
+        self._D = np.empty(cap)
+        if old is not None:
+            self._L[:n, :n] = old[0][:n, :n]
+            for new, prev in zip((self._Vb, self._Cb, self._Zb, self._Wb, self._D), old[1:]):
+                new[:n] = prev[:n]
+        self._cap = cap
+
+    def _add(self, z: np.ndarray, w: np.ndarray) -> bool:
+        """The data rule for one observation; returns whether the data changed."""
+        self.n_seen_ += 1
+        n = self._n
+        sf, sn2, p = self.sigma_f_, self._sn**2, self._p
+        kz = _rbf(self._Zb[:n], z[None], sf, self.length_scale_)[:, 0]
+        b = np.empty(n)
+        _forward(self._L, n, kz, b)
+        var_z = sf - float(b @ b)
+        s = var_z + sn2
+        if not s > 0.0 or not np.isfinite(s):
+            raise self._not_pd(n + 1, f" (Schur complement {s:g} at z={z.tolist()})")
+        mean_z = b @ self._Cb[:n]
+        if (
+            self._novelty is not None
+            and np.sqrt(max(var_z, 0.0)) <= self._novelty * self._sn
+            and np.all(np.abs(w - mean_z) <= self._beta * np.sqrt(s))
+        ):
+            self.n_skipped_ += 1
+            return False
+        if n + 1 > self._cap:
+            limit = None if self._max_obs is None else self._max_obs + 1
+            grow = max(n + 1, n + n // 2)
+            self._alloc(grow if limit is None else min(limit, grow))
+        # border the factor; one backward pass gives the new alpha and L'^-T e_n, whose
+        # head is -a / ell with a = (K + sn^2 I)^-1 k(Z, z)
+        ell = np.sqrt(s)
+        L = self._L
+        L[n, :n] = b
+        L[n, n] = ell
+        c_z = (w - mean_z) / ell
+        self._Cb[n] = c_z
+        rhs = np.zeros((p + 1, n + 1))
+        rhs[:p] = self._Cb[: n + 1].T
+        rhs[p, n] = 1.0
+        sol = np.empty_like(rhs)
+        _backward_rows(L, n + 1, rhs, sol)
+        a = sol[p, :n] * -ell
+        d_new = self._D[:n] + a * a / s
+        d_z = 1.0 / s
+        full = self._max_obs is not None and n >= self._max_obs
+        if full and d_z >= d_new.max():
+            L[n, : n + 1] = 0.0  # the newcomer is the most redundant: undo the border
+            self.n_skipped_ += 1
+            return False
+        k_nodes = _rbf(z[None], self._grid, sf, self.length_scale_)[0]
+        v_z = np.empty(k_nodes.shape[0])
+        _vt_times(self._Vb, n, b, v_z)
+        v_z = (k_nodes - v_z) / ell
+        self._Vb[n] = v_z
+        self._Zb[n] = z
+        self._Wb[n] = w
+        self._D[:n] = d_new
+        self._D[n] = d_z
+        self._alpha = sol[:p].T.copy()
+        self._gmean += np.outer(v_z, c_z)
+        self._gvar -= v_z * v_z
+        self._n = n + 1
+        if full:
+            self._drop(int(np.argmax(self._D[: n + 1])))
+        return True
+
+    def _drop(self, j: int) -> None:
+        """Remove kept observation ``j`` (downdate of the factor and the node posterior)."""
+        n = self._n
+        e_j = np.zeros(n)
+        e_j[j] = 1.0
+        y = np.empty(n)
+        _forward(self._L, n, e_j, y)
+        p_j = np.empty(n)
+        _backward(self._L, n, y, p_j)  # column j of P = (K + sn^2 I)^-1
+        keep = np.arange(n) != j
+        # block inverse: P' = P_-j,-j - p p' / P_jj, so alpha' = alpha_-j - p alpha_j / P_jj
+        self._alpha = self._alpha[keep] - np.outer(p_j[keep], self._alpha[j]) / p_j[j]
+        self._D[:n] -= p_j * p_j / p_j[j]
+        e_v, e_c = _remove_row(self._L, n, j, self._Vb, self._Cb)
+        for buf in (self._Zb, self._Wb, self._D):
+            buf[j : n - 1] = buf[j + 1 : n]
+        self._gvar += e_v * e_v
+        self._gmean -= np.outer(e_v, e_c)
+        self._n = n - 1
+        self.n_dropped_ += 1
+
+    def _finish(self, fresh_alpha: bool = False) -> None:
+        """After a change of the data: ``|mu|_H`` and the envelope tables (and ``alpha``
+        from the factor when ``fresh_alpha``)."""
+        n, p = self._n, self._p
+        if fresh_alpha:
+            sol = np.empty((p, n))
+            _backward_rows(self._L, n, np.ascontiguousarray(self._Cb[:n].T), sol)
+            self._alpha = sol.T.copy()
+        c = self._Cb[:n]
+        alpha = self._alpha
+        # |mu|_H^2 = alpha' K alpha = W' alpha - sn^2 |alpha|^2 = |C|^2 - sn^2 |alpha|^2
+        norm2 = np.einsum("ip,ip->p", c, c) - self._sn**2 * np.einsum("ip,ip->p", alpha, alpha)
+        self._Lc = None
+        if not self.fit_hyperparameters:
+            self._gpr = None
         self.n_obs_ = int(n)
-        self._L = L
-        self._alpha = alpha
         self.rkhs_norm_ = np.sqrt(np.maximum(norm2, 0.0))
-        v = self._V
-        mean = v.T @ c
-        var = sf - np.einsum("ij,ij->j", v, v)
-        self._build_envelope(mean, np.sqrt(np.maximum(var, 0.0))[:, None])
+        self._build_envelope(self._gmean, np.sqrt(np.maximum(self._gvar, 0.0))[:, None])
 
-    @property
-    def _V(self) -> np.ndarray:
-        """``L^-1 K(Z, grid)``, shape ``(N, G)``."""
-        return self._V_buf[: self._V_n]
-
-    def _V_append(self, rows: np.ndarray) -> None:
-        need = self._V_n + rows.shape[0]
-        if need > self._V_buf.shape[0]:
-            buf = np.empty((max(need, 2 * self._V_buf.shape[0], 16), rows.shape[1]))
-            buf[: self._V_n] = self._V_buf[: self._V_n]
-            self._V_buf = buf
-        self._V_buf[self._V_n : need] = rows
-        self._V_n = need
-
-    # -- posterior from the cache --------------------------------------------------------
+    # -- posterior from the factor -------------------------------------------------------
     def _posterior(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and sd ``(M, p)`` at ``z (M, q)`` from the Cholesky cache (chunked)."""
+        """Mean and sd ``(M, p)`` at ``z (M, q)`` from the Cholesky factor (chunked)."""
+        n = self._n
         m = z.shape[0]
-        p = self._alpha.shape[1]
+        p = self._p
         mean = np.empty((m, p))
         sd = np.empty((m, p))
-        step = max(1, _CHUNK // max(1, self.n_obs_))
+        step = max(1, _CHUNK // max(1, n))
         for s in range(0, m, step):
-            ks = _rbf(z[s : s + step], self.Z_, self.sigma_f_, self.length_scale_)
+            ks = _rbf(z[s : s + step], self._Zb[:n], self.sigma_f_, self.length_scale_)
             mean[s : s + step] = ks @ self._alpha
-            v = solve_triangular(self._L, ks.T, lower=True, check_finite=False)
-            var = self.sigma_f_ - np.einsum("ij,ij->j", v, v)
-            sd[s : s + step] = np.sqrt(np.maximum(var, 0.0))[:, None]
+            if ks.shape[0] <= _SMALL_BATCH:
+                v = np.empty_like(ks)
+                _forward_rows(self._L, n, ks, v)
+                ss = np.einsum("ij,ij->i", v, v)
+            else:
+                if self._Lc is None:
+                    self._Lc = np.ascontiguousarray(self._L[:n, :n])
+                v = solve_triangular(self._Lc, ks.T, lower=True, check_finite=False)
+                ss = np.einsum("ij,ij->j", v, v)
+            sd[s : s + step] = np.sqrt(np.maximum(self.sigma_f_ - ss, 0.0))[:, None]
         return mean, sd
 
     def _grid_axes(self, nodes: np.ndarray) -> list[np.ndarray]:
         return [np.linspace(self._dlo[a], self._dhi[a], nodes[a]) for a in range(self._q)]
 
     def _setup_grid(self) -> None:
-        """Grid nodes, table strides and the covering radius (fixed between fits)."""
+        """Grid nodes, table strides and look-up tables (fixed between fits)."""
         nodes = self._cells + 1
         axes = self._grid_axes(nodes)
         self._grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, self._q)
@@ -533,23 +892,23 @@ class GPLearner:
         self.grid_shape_ = tuple(int(n) for n in nodes)
 
     def _build_envelope(self, mean: np.ndarray, sd: np.ndarray) -> None:
-        """Tabulate ``h-``, ``h+`` on the grid and build the sparse tables (step 4)."""
+        """Node values of ``h-``, ``h+``, their sparse tables and the margin (steps 4-5)."""
         p = mean.shape[1]
         shape = self.grid_shape_ + (p,)
-        self._tmin = _sparse_table((mean - self._beta * sd).reshape(shape), np.minimum).reshape(
-            -1, p
-        )
-        self._tmax = _sparse_table((mean + self._beta * sd).reshape(shape), np.maximum).reshape(
-            -1, p
-        )
-        cell = (self._dhi - self._dlo) / self._cells
-        rho = _RHO_SLACK * float(np.sqrt(np.sum((0.5 * cell / self.length_scale_) ** 2)))
+        self._hlo = mean - self._beta * sd
+        self._hhi = mean + self._beta * sd
+        self._tmin = _sparse_table(self._hlo.reshape(shape), np.minimum).reshape(-1, p)
+        self._tmax = _sparse_table(self._hhi.reshape(shape), np.maximum).reshape(-1, p)
+        u = _RHO_SLACK * (self._dhi - self._dlo) / self._cells / self.length_scale_
+        second = np.sqrt(3.0 * self.sigma_f_) / 8.0 * float(np.sum(u * u))
+        first = float(kernel_metric(np.linalg.norm(u), self.sigma_f_))
+        self.interpolation_error_ = min(second, first)
         lip = self.rkhs_norm_ + self._beta
         self.fallback_ = lip * np.sqrt(self.sigma_f_)
-        self.margin_ = lip * float(kernel_metric(rho, self.sigma_f_)) + _NUM_SLACK * (
+        self.margin_ = lip * self.interpolation_error_ + _NUM_SLACK * (
             self.fallback_ + np.sqrt(self.sigma_f_)
         )
-        self.covering_radius_ = rho
+        self.covering_radius_ = 0.5 * float(np.linalg.norm(u))
 
     # -- queries -------------------------------------------------------------------------
     def predict(self, z: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -567,19 +926,10 @@ class GPLearner:
         self._check_fitted()
         a = self._as_inputs(z, "z")
         flat = a.reshape(-1, self._q)
-        p = self.W_.shape[1]
+        out = a.shape[:-1] + (self._p,)
         if flat.shape[0] == 0:
-            return np.empty(a.shape[:-1] + (p,)), np.empty(a.shape[:-1] + (p,))
-        m = flat.shape[0]
-        mean = np.empty((m, p))
-        sd = np.empty((m, p))
-        step = max(1, _CHUNK // self.n_obs_)  # bounds the (chunk, N) kernel matrix
-        for s in range(0, m, step):
-            mu, sig = self.gpr_.predict(flat[s : s + step], return_std=True)
-            rows = mu.shape[0]
-            mean[s : s + rows] = np.reshape(mu, (rows, p))
-            sd[s : s + rows] = np.reshape(sig, (rows, -1))
-        out = a.shape[:-1] + (p,)
+            return np.empty(out), np.empty(out)
+        mean, sd = self._posterior(np.ascontiguousarray(flat))
         return mean.reshape(out), sd.reshape(out)
 
     def band(self, z: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -641,7 +991,7 @@ class GPLearner:
             )
         if not np.all(lo <= hi):  # also catches NaN
             raise self._bad_boxes(lo, hi)
-        out = lo.shape[:-1] + (self.W_.shape[1],)
+        out = lo.shape[:-1] + (self._p,)
         lo2 = lo.reshape(-1, self._q)
         hi2 = hi.reshape(-1, self._q)
         if mode == "certified":
@@ -650,41 +1000,83 @@ class GPLearner:
             wl, wh = self._reference(lo2, hi2)
         return wl.reshape(out), wh.reshape(out)
 
+    def _block(self, tab: np.ndarray, fn: np.ufunc, j0: np.ndarray, j1: np.ndarray) -> np.ndarray:
+        """``fn`` over the node blocks ``j0 <= j <= j1`` (``(B, q)`` ints); ``(B, p)``."""
+        k = self._lg[j1 - j0]
+        j1 = j1 - self._pow2m1[k]
+        base = k @ self._lev_stride
+        res = None
+        for choice in itertools.product((0, 1), repeat=self._q):
+            f = base.copy()
+            for a, c in enumerate(choice):
+                f += (j1 if c else j0)[:, a] * self._pos_stride[a]
+            v = np.take(tab, f, axis=0)  # several times faster than fancy indexing of rows
+            if res is None:
+                res = v
+            else:
+                fn(res, v, out=res)
+        return res
+
     def _certified(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Table look-ups minus/plus the margin (steps 5 and 6); ``(B, q)`` -> ``(B, p)``."""
+        """Interpolant extremes minus/plus the margin (steps 5 and 6); ``(B, q)`` -> ``(B, p)``."""
+        q, b_n = self._q, lo.shape[0]
         outside = (lo < self._dlo) | (hi > self._dhi)
         t_lo = (lo - self._dlo) * self._inv_h
         t_hi = (hi - self._dlo) * self._inv_h
         for t in (t_lo, t_hi):  # the in-domain part (np.clip is slower)
             np.maximum(t, 0.0, out=t)
             np.minimum(t, self._cells, out=t)
-        j0 = np.floor(t_lo).astype(np.intp)
-        j1 = np.ceil(t_hi).astype(np.intp)
-        k = self._lg[j1 - j0]
-        j1 -= self._pow2m1[k]
-        if self._q == 1:
-            base = k[:, 0] * self._lev_stride[0]
-            f0 = base + j0[:, 0]
-            f1 = base + j1[:, 0]
-            # np.take is several times faster than fancy indexing of rows
-            wl = np.minimum(np.take(self._tmin, f0, axis=0), np.take(self._tmin, f1, axis=0))
-            wh = np.maximum(np.take(self._tmax, f0, axis=0), np.take(self._tmax, f1, axis=0))
-        else:
-            base = k @ self._lev_stride
-            starts = (j0 * self._pos_stride, j1 * self._pos_stride)
-            wl = wh = None
-            for choice in itertools.product((0, 1), repeat=self._q):
-                f = base.copy()
-                for a, c in enumerate(choice):
-                    f += starts[c][:, a]
-                if wl is None:
-                    wl = np.take(self._tmin, f, axis=0)
-                    wh = np.take(self._tmax, f, axis=0)
-                else:
-                    np.minimum(wl, np.take(self._tmin, f, axis=0), out=wl)
-                    np.maximum(wh, np.take(self._tmax, f, axis=0), out=wh)
+        ends = []  # per box end: the cell holding it and its position in the cell
+        for t in (t_lo, t_hi):
+            i = np.minimum(np.floor(t).astype(np.intp), self._cells - 1)
+            ends.append((i, t - i))
+        n0 = np.ceil(t_lo).astype(np.intp)
+        n1 = np.floor(t_hi).astype(np.intp)
+        if np.all(t_lo == n0) and np.all(t_hi == n1):  # boxes of whole cells: the block
+            wl = self._block(self._tmin, np.minimum, n0, n1) - self.margin_
+            wh = self._block(self._tmax, np.maximum, n0, n1) + self.margin_
+            return self._with_fallback(wl, wh, outside)
+        # the nodes strictly inside: a box end on a node is covered by the end terms. A
+        # node within _END_TOL cells of an end counts as that end (rounding of t): the end
+        # term differs from it by at most 2 _END_TOL fallback_, far inside the slack.
+        n0 = np.minimum(np.floor(t_lo + _END_TOL).astype(np.intp) + 1, self._cells)
+        n1 = np.ceil(t_hi - _END_TOL).astype(np.intp) - 1
+        inner = n0 <= n1
+        n1 = np.maximum(n0, n1)
+        wl = np.full((b_n, self._p), np.inf)
+        wh = np.full((b_n, self._p), -np.inf)
+        for at_end in itertools.product((False, True), repeat=q):
+            S = [a for a in range(q) if at_end[a]]  # axes held at a box end
+            free = [a for a in range(q) if not at_end[a]]  # axes over the inside nodes
+            valid = np.all(inner[:, free], axis=1) if free else np.ones(b_n, bool)
+            if not valid.any():
+                continue
+            for end in itertools.product((0, 1), repeat=len(S)):
+                acc_lo = np.zeros((b_n, self._p))
+                acc_hi = np.zeros((b_n, self._p))
+                for corner in itertools.product((0, 1), repeat=len(S)):
+                    wgt = np.ones(b_n)
+                    j0 = n0.copy()
+                    j1 = n1.copy()
+                    for a, e, c in zip(S, end, corner):
+                        i, f = ends[e]
+                        j0[:, a] = j1[:, a] = i[:, a] + c
+                        wgt = wgt * (f[:, a] if c else 1.0 - f[:, a])
+                    acc_lo += wgt[:, None] * self._block(self._tmin, np.minimum, j0, j1)
+                    acc_hi += wgt[:, None] * self._block(self._tmax, np.maximum, j0, j1)
+                if free:
+                    acc_lo[~valid] = np.inf
+                    acc_hi[~valid] = -np.inf
+                np.minimum(wl, acc_lo, out=wl)
+                np.maximum(wh, acc_hi, out=wh)
         wl -= self.margin_
         wh += self.margin_
+        return self._with_fallback(wl, wh, outside)
+
+    def _with_fallback(
+        self, wl: np.ndarray, wh: np.ndarray, outside: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Step 6: boxes reaching outside the domain also get the global fallback."""
         out_any = outside.any(axis=1)
         if out_any.any():
             sel = out_any[:, None]
@@ -692,10 +1084,72 @@ class GPLearner:
             wh = np.where(sel, np.maximum(wh, self.fallback_), wh)
         return wl, wh
 
+    def cell_bounds(
+        self, lo: Any, hi: Any, cells: Any
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Certified bounds of every cell of a uniform grid at once.
+
+        The fast path of :meth:`safemm.tables.TabulatedBound.from_bound`: when the grid
+        covers exactly the envelope's domain and splits every envelope cell into a whole
+        number of cells per axis, each grid cell lies in one envelope cell, where the
+        interpolant is multilinear, so its extreme over the grid cell is at the grid
+        cell's corners: the bound is the interpolant at the grid nodes (one small matrix
+        product per axis), the extreme over each cell's corners, minus (plus)
+        ``margin_``. The same values as :meth:`box_bounds` on each cell, to rounding.
+
+        Parameters
+        ----------
+        lo, hi : array_like, shape (q,)
+            Corners of the gridded region.
+        cells : int or sequence of int, length q
+            Cells per axis of the grid.
+
+        Returns
+        -------
+        (w_lo, w_hi) or None
+            Arrays of shape ``(*cells, p)``; None when the learner is not in
+            ``"certified"`` mode or the grid does not refine the envelope's.
+        """
+        self._check_fitted()
+        if self.mode != "certified":
+            return None
+        q = self._q
+        lo = np.asarray(lo, dtype=float).reshape(-1)
+        hi = np.asarray(hi, dtype=float).reshape(-1)
+        cells = np.asarray(cells)
+        if cells.ndim > 1 or not np.issubdtype(cells.dtype, np.integer):
+            return None
+        cells = np.broadcast_to(cells, (q,)).astype(np.intp)
+        if lo.shape != (q,) or hi.shape != (q,) or np.any(cells < 1):
+            return None
+        if not (np.array_equal(lo, self._dlo) and np.array_equal(hi, self._dhi)):
+            return None
+        if np.any(cells % self._cells):
+            return None
+        shape = self.grid_shape_ + (self._p,)
+        vals = [self._hlo.reshape(shape), self._hhi.reshape(shape)]
+        for a in range(q):  # interpolate along each axis in turn (tensor product)
+            r = int(cells[a] // self._cells[a])
+            if r == 1:
+                continue
+            m = np.arange(cells[a] + 1)
+            i = np.minimum(m // r, self._cells[a] - 1)
+            f = ((m - i * r) / r).reshape((-1,) + (1,) * (q - a))
+            vals = [np.take(v, i, axis=a) * (1.0 - f) + np.take(v, i + 1, axis=a) * f
+                    for v in vals]
+        out = []
+        for v, fn in zip(vals, (np.minimum, np.maximum)):
+            res = None
+            for choice in itertools.product((0, 1), repeat=q):
+                sl = tuple(slice(1, None) if c else slice(None, -1) for c in choice)
+                res = v[sl].copy() if res is None else fn(res, v[sl], out=res)
+            out.append(res)
+        return out[0] - self.margin_, out[1] + self.margin_
+
     def _reference(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The reference's grid sampling, vectorised; ``(B, q)`` -> ``(B, p)``."""
         b = lo.shape[0]
-        p = self.W_.shape[1]
+        p = self._p
         r = int(self.reference_points)
         wl = np.tile(-self.fallback_, (b, 1))
         wh = np.tile(self.fallback_, (b, 1))
@@ -724,7 +1178,9 @@ class GPLearner:
         Parameters
         ----------
         grid_cells : int, optional
-            Grid points per axis (200 in 1-D, 60 per axis in 2-D by default).
+            Grid points per axis. By default the envelope's nodes (every ``s``-th node per
+            axis for about 200 points in 1-D and at least 30 per axis in 2-D), whose
+            posterior is kept up to date anyway: ``O(G)`` instead of ``O(N^2 G)``.
 
         Returns
         -------
@@ -733,7 +1189,26 @@ class GPLearner:
         """
         self._check_fitted()
         if grid_cells is None:
-            grid_cells = _DEFAULT_SNAPSHOT.get(self._q, 20)
+            want = _DEFAULT_SNAPSHOT.get(self._q, 20)
+            step = np.maximum(1, self._cells // want)
+            nodes = self._cells // step + 1
+            if np.all(self._cells % step == 0) and np.all(nodes >= want // 2):
+                sl = tuple(slice(None, None, int(s)) for s in step)
+                g_shape = self.grid_shape_
+                grid = self._grid.reshape(g_shape + (self._q,))[sl].reshape(-1, self._q)
+                mean = self._gmean.reshape(g_shape + (self._p,))[sl].reshape(-1, self._p)
+                sd = np.sqrt(np.maximum(self._gvar, 0.0)).reshape(g_shape)[sl].reshape(-1, 1)
+                return GPSnapshot(
+                    grid=grid.copy(),
+                    grid_shape=tuple(int(n) for n in nodes),
+                    mean=mean.copy(),
+                    sd=np.repeat(sd, self._p, axis=1),
+                    beta=self._beta,
+                    truth=None,
+                    z_obs=self.Z_.copy(),
+                    w_obs=self.W_.copy(),
+                )
+            grid_cells = want
         if isinstance(grid_cells, bool) or not isinstance(grid_cells, numbers.Integral):
             raise TypeError(f"grid_cells must be an int, got {grid_cells!r}")
         if grid_cells < 2:

@@ -90,15 +90,20 @@ class TabulatedBound:
         if np.any(cells < 1) or np.any(cells >= 1 << 16):
             raise ValueError(f"cells must be in [1, 65535] per axis, got {cells.tolist()}")
         cell = domain.width / cells
-        axes = [domain.lo[i] + cell[i] * np.arange(cells[i] + 1) for i in range(q)]
-        if q == 1:
-            lo = axes[0][:-1, None]
-            hi = axes[0][1:, None]
+        fast = getattr(bound, "cell_bounds", None)
+        res = fast(domain.lo, domain.hi, cells) if callable(fast) else None
+        if res is None:
+            axes = [domain.lo[i] + cell[i] * np.arange(cells[i] + 1) for i in range(q)]
+            if q == 1:
+                lo = axes[0][:-1, None]
+                hi = axes[0][1:, None]
+            else:
+                gx, gy = np.meshgrid(axes[0], axes[1], indexing="ij")
+                lo = np.stack([gx[:-1, :-1], gy[:-1, :-1]], axis=-1)
+                hi = np.stack([gx[1:, 1:], gy[1:, 1:]], axis=-1)
+            wlo, whi = bound.box_bounds(lo, hi)
         else:
-            gx, gy = np.meshgrid(axes[0], axes[1], indexing="ij")
-            lo = np.stack([gx[:-1, :-1], gy[:-1, :-1]], axis=-1)
-            hi = np.stack([gx[1:, 1:], gy[1:, 1:]], axis=-1)
-        wlo, whi = bound.box_bounds(lo, hi)
+            wlo, whi = res
         glo, ghi = bound.box_bounds(np.full(q, -np.inf), np.full(q, np.inf))
         wlo, whi = np.asarray(wlo, float), np.asarray(whi, float)
         # 1-D: (L, G, p); 2-D: (Lx, Ly, Gx, Gy, p)

@@ -3,6 +3,7 @@ queries and dense sampling of the band over random boxes."""
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import zlib
 
@@ -135,17 +136,39 @@ def test_sparse_table_matches_brute_force(shape):
 
 
 # -- certified bounds against dense sampling ---------------------------------------------
+def sklearn_band(gp):
+    """``z (..., q) -> (h-, h+)`` from a fresh scikit-learn fit on the data the learner
+    kept, with its hyper-parameters (independent of the learner's factor and tables)."""
+    q, p = gp.Z_.shape[1], gp.W_.shape[1]
+    ls = gp.length_scale_ if q > 1 else float(gp.length_scale_[0])
+    kern = ConstantKernel(gp.sigma_f_, "fixed") * RBF(ls, "fixed")
+    sk = GaussianProcessRegressor(kern, alpha=gp.sigma_n**2, optimizer=None).fit(
+        np.array(gp.Z_), np.array(gp.W_))
+
+    def band(z):
+        flat = z.reshape(-1, q)
+        m, s = sk.predict(flat, return_std=True)
+        m = m.reshape(-1, p)
+        s = np.broadcast_to(s.reshape(len(flat), -1), m.shape)
+        out = z.shape[:-1] + (p,)
+        return (m - gp.beta * s).reshape(out), (m + gp.beta * s).reshape(out)
+
+    return band
+
+
 def sampled_band_extremes(gp, lo, hi, per_axis, refine):
     """Min of h- and max of h+ over a grid of ``per_axis`` points per axis in each box
     (corners included), refined by a local ``refine``-point grid around the sampled
-    extremes. Uses scikit-learn's predict (independent of the envelope's cache)."""
+    extremes. Uses a fresh scikit-learn fit on the kept data (independent of the
+    learner's factor and tables)."""
     b, q = lo.shape
     lo_c = np.clip(lo, -60.0, 60.0)  # infinite corners: sample a wide finite part
     hi_c = np.clip(hi, -60.0, 60.0)
     s = np.linspace(0.0, 1.0, per_axis)
     idx = np.stack(np.meshgrid(*([np.arange(per_axis)] * q), indexing="ij"), -1).reshape(-1, q)
     pts = lo_c[:, None, :] + (hi_c - lo_c)[:, None, :] * s[idx][None]
-    hl, hh = gp.band(pts)
+    band = sklearn_band(gp)
+    hl, hh = band(pts)
     mn, mx = hl.min(1), hh.max(1)
     step = (hi_c - lo_c) / (per_axis - 1)
     r = np.linspace(-1.0, 1.0, refine)
@@ -155,9 +178,9 @@ def sampled_band_extremes(gp, lo, hi, per_axis, refine):
         return np.clip(loc, lo_c[:, None, :], hi_c[:, None, :])
 
     for o in range(hl.shape[-1]):
-        low = gp.band(around(pts[np.arange(b), np.argmin(hl[..., o], axis=1)]))[0]
+        low = band(around(pts[np.arange(b), np.argmin(hl[..., o], axis=1)]))[0]
         mn[:, o] = np.minimum(mn[:, o], low[..., o].min(1))
-        high = gp.band(around(pts[np.arange(b), np.argmax(hh[..., o], axis=1)]))[1]
+        high = band(around(pts[np.arange(b), np.argmax(hh[..., o], axis=1)]))[1]
         mx[:, o] = np.maximum(mx[:, o], high[..., o].max(1))
     return mn, mx, step
 
@@ -294,7 +317,7 @@ def test_update_matches_refit_and_shrinks_bounds_near_new_data(params):
     q = np.atleast_1d(params["domain_lo"]).size
     Z, W = smooth_data(rng, 12, params["domain_lo"], params["domain_hi"], 0.1, spread=0.0)
     W = W[:, :1]
-    gp = GPLearner(**params).fit(Z[:8], W[:8])
+    gp = GPLearner(**params, novelty=None).fit(Z[:8], W[:8])  # keep every observation
     z_new = np.full(q, 2.0)
     box_lo, box_hi = z_new - 0.1, z_new + 0.1
     before = gp.box_bounds(box_lo, box_hi)
@@ -303,7 +326,7 @@ def test_update_matches_refit_and_shrinks_bounds_near_new_data(params):
     assert after[1][0] - after[0][0] < before[1][0] - before[0][0]
     assert gp.n_obs_ == 9
     gp.update(Z[8:], W[8:])  # several at once
-    ref = GPLearner(**params).fit(np.vstack([Z[:8], z_new, Z[8:]]),
+    ref = GPLearner(**params, novelty=None).fit(np.vstack([Z[:8], z_new, Z[8:]]),
                                   np.vstack([W[:8], [[0.05]], W[8:]]))
     np.testing.assert_allclose(gp._tmin, ref._tmin, atol=1e-9)
     np.testing.assert_allclose(gp._tmax, ref._tmax, atol=1e-9)
@@ -385,6 +408,9 @@ def test_bad_boxes_raise_naming_the_values():
         (dict(cells=2.5), "cells"),
         (dict(mode="exact"), "mode"),
         (dict(reference_points=1), "reference_points"),
+        (dict(max_obs=0), "max_obs"),
+        (dict(max_obs=2.5), "max_obs"),
+        (dict(novelty=-1.0), "novelty"),
     ],
 )
 def test_bad_parameters_raise_at_fit(change, match):
@@ -405,3 +431,156 @@ def test_bad_data_and_unfitted():
         gp.fit([[0.0], [1.0]], [0.0, np.nan])
     with pytest.raises(ValueError, match="0 rows"):
         gp.fit(np.zeros((0, 1)), np.zeros((0, 1)))
+    with pytest.raises(ValueError, match=r"fit got 3 observations, more than max_obs=2"):
+        GPLearner(**QUAD, max_obs=2).fit([[0.0], [1.0], [2.0]], [0.0, 1.0, 2.0])
+
+
+# -- incremental updates and the data rule -----------------------------------------------
+def sklearn_posterior(gp, z):
+    """Mean and sd ``(M, p)`` of scikit-learn refitted from scratch on the kept data."""
+    q, p = gp.Z_.shape[1], gp.W_.shape[1]
+    ls = gp.length_scale_ if q > 1 else float(gp.length_scale_[0])
+    kern = ConstantKernel(gp.sigma_f_, "fixed") * RBF(ls, "fixed")
+    sk = GaussianProcessRegressor(kern, alpha=gp.sigma_n**2, optimizer=None).fit(
+        np.array(gp.Z_), np.array(gp.W_))
+    m, s = sk.predict(z, return_std=True)
+    m = m.reshape(len(z), p)
+    return m, np.broadcast_to(s.reshape(len(z), -1), m.shape)
+
+
+def assert_matches_refit(gp, rng, tol=1e-9):
+    """The learner's posterior (queries and the grid behind the tables) equals a
+    scikit-learn refit and a fresh GPLearner fit on the data it kept."""
+    lo, hi = np.atleast_1d(gp.domain_lo), np.atleast_1d(gp.domain_hi)
+    z = rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), (300, lo.size))
+    m0, s0 = sklearn_posterior(gp, z)
+    for chunk in (z[:5], z):  # both solve paths (compiled few-point, LAPACK batch)
+        m, s = gp.predict(chunk)
+        np.testing.assert_allclose(m, m0[: len(chunk)], rtol=0, atol=tol)
+        np.testing.assert_allclose(s, s0[: len(chunk)], rtol=0, atol=tol)
+    snap = gp.snapshot()  # the node posterior the envelope is built from
+    m1, s1 = sklearn_posterior(gp, snap.grid)
+    np.testing.assert_allclose(snap.mean, m1, rtol=0, atol=tol)
+    np.testing.assert_allclose(snap.sd, s1, rtol=0, atol=tol)
+    args = {k: getattr(gp, k) for k in inspect.signature(GPLearner).parameters}
+    fresh = GPLearner(**args).fit(np.array(gp.Z_), np.array(gp.W_))
+    np.testing.assert_allclose(gp.rkhs_norm_, fresh.rkhs_norm_, rtol=1e-8)
+    np.testing.assert_allclose(gp._hlo, fresh._hlo, rtol=0, atol=tol)
+    np.testing.assert_allclose(gp._hhi, fresh._hhi, rtol=0, atol=tol)
+    np.testing.assert_allclose(gp.margin_, fresh.margin_, rtol=1e-8)
+
+
+UPDATE_CASES = [
+    ("1d", QUAD, 5.0, 2),
+    ("2d", CAR, 0.1, 1),
+    ("2d-ard", dict(sigma_f=2.0, length_scale=(0.8, 2.5), sigma_n=0.05, domain_lo=[0.0, -2.0],
+                    domain_hi=[5.0, 6.0], cells=(25, 20)), 1.5, 2),
+]
+
+
+@pytest.mark.parametrize("label, params, scale, p", UPDATE_CASES,
+                         ids=[c[0] for c in UPDATE_CASES])
+def test_incremental_posterior_equals_sklearn_refit(label, params, scale, p):
+    """400 one-at-a-time updates and a batch, every one kept: the bordered factor and node
+    posterior equal a from-scratch scikit-learn fit to 1e-9."""
+    rng = np.random.default_rng(zlib.crc32(label.encode()))
+    Z, W = smooth_data(rng, 425, params["domain_lo"], params["domain_hi"], scale)
+    W = W[:, :p]
+    gp = GPLearner(**params, novelty=None, max_obs=None).fit(Z[:5], W[:5])
+    for i in range(5, 405):
+        gp.update(Z[i], W[i])
+    gp.update(Z[405:], W[405:])
+    assert gp.n_obs_ == 425 and gp.n_seen_ == 425 and gp.n_skipped_ == gp.n_dropped_ == 0
+    np.testing.assert_array_equal(gp.Z_, Z)
+    assert_matches_refit(gp, rng)
+
+
+def test_update_does_not_refit_sklearn(monkeypatch):
+    gp = GPLearner(**QUAD, novelty=None).fit(QUAD_ANCHORS[:, :1], QUAD_ANCHORS[:, 1])
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("update refitted scikit-learn")
+
+    monkeypatch.setattr(GaussianProcessRegressor, "fit", refuse)
+    gp.update([4.5], [2.0])
+    gp.update(np.array([[6.5], [7.5]]), np.array([3.0, 3.5]))
+    assert gp.n_obs_ == 9
+    with pytest.raises(AssertionError, match="refitted"):
+        gp.gpr_  # noqa: B018 - scikit-learn's model is fitted only when asked for
+
+
+def test_skip_rule_keeps_only_informative_observations():
+    rng = np.random.default_rng(10)
+    z = np.linspace(0.0, 5.0, 40)[:, None]
+    gp = GPLearner(**QUAD).fit(z, np.sin(z) + 0.1 * rng.standard_normal((40, 1)))
+    probe = np.array([[2.5]])
+    m, s = gp.predict(probe)
+    assert s[0, 0] < 0.1  # denser than the noise: the GP predicts g(2.5) within it
+    before = gp.box_bounds([2.0], [3.0])
+    gp.update([2.5], m[0] + 0.1)  # within beta sqrt(sd^2 + sn^2) of the mean: skipped
+    assert gp.n_obs_ == 40 and gp.n_skipped_ == 1 and gp.n_seen_ == 41
+    np.testing.assert_array_equal(gp.box_bounds([2.0], [3.0]), before)
+    np.testing.assert_array_equal(gp.predict(probe)[0], m)
+    gp.update([2.5], m[0] + 1.0)  # a surprise: kept
+    assert gp.n_obs_ == 41
+    far = gp.predict([[11.0]])
+    gp.update([11.0], far[0][0])  # predicted exactly, but uncertain there: kept
+    assert gp.n_obs_ == 42 and gp.n_skipped_ == 1
+    keep_all = GPLearner(**QUAD, novelty=None).fit(z, np.sin(z))
+    keep_all.update([2.5], keep_all.predict(probe)[0][0])
+    assert keep_all.n_obs_ == 41
+
+
+def test_cap_drops_the_most_redundant_observation():
+    z = np.array([[0.0], [0.05], [3.0], [6.0], [9.0]])
+    w = np.array([1.0, 1.02, -0.5, 0.7, 0.2])
+    gp = GPLearner(**QUAD, novelty=None, max_obs=5).fit(z, w)
+    gp.update([12.0], [0.4])
+    kept = sorted(np.array(gp.Z_)[:, 0].tolist())
+    assert gp.n_obs_ == 5 and gp.n_dropped_ == 1 and 12.0 in kept
+    assert (0.0 in kept) != (0.05 in kept)  # one of the near-duplicate pair went
+    assert_matches_refit(gp, np.random.default_rng(11))
+    # a newcomer more redundant than every kept point (between two close ones) is itself
+    # the one left out
+    gp = GPLearner(**QUAD, novelty=None, max_obs=5).fit(
+        [[0.0], [3.0], [6.0], [11.9], [12.1]], [1.0, -0.5, 0.7, 0.4, 0.41])
+    before = np.array(gp.Z_)
+    gp.update([12.0], [0.405])
+    assert gp.n_obs_ == 5 and gp.n_skipped_ == 1 and gp.n_dropped_ == 0
+    np.testing.assert_array_equal(gp.Z_, before)
+    assert_matches_refit(gp, np.random.default_rng(12))
+
+
+@pytest.mark.parametrize("q", [1, 2], ids=["1d", "2d"])
+def test_long_stream_stays_bounded_and_sound(q):
+    """A long stream (3000 observations, a random walk over the domain as in a run): the
+    rule bounds the data, the posterior is still exactly that of the kept data after
+    hundreds of drops, and the certified bound holds against a dense sampling of the
+    band of the GP actually used (scikit-learn on the kept data)."""
+    rng = np.random.default_rng(12 + q)
+    params, scale, cap = (QUAD, 5.0, None) if q == 1 else (CAR, 0.1, 120)
+    lo, hi = np.atleast_1d(params["domain_lo"]), np.atleast_1d(params["domain_hi"])
+    freq = rng.normal(0.0, 0.7, (q, 1))
+    steps = rng.normal(0.0, 0.05 * (hi - lo), (3000, q))
+    walk = np.cumsum(steps, axis=0)
+    span = hi - lo  # reflect the walk into the domain
+    zz = lo + span - np.abs(np.mod(walk - lo, 2 * span) - span)
+    ww = scale * np.sin(zz @ freq) + params["sigma_n"] * rng.standard_normal((3000, 1))
+    gp = GPLearner(**params, max_obs=cap).fit(zz[:3], ww[:3])
+    sizes = []
+    for i in range(3, 3000):
+        gp.update(zz[i], ww[i])
+        sizes.append(gp.n_obs_)
+    print(f"\n{q}-D stream of 3000: kept {gp.n_obs_}, skipped {gp.n_skipped_}, dropped "
+          f"{gp.n_dropped_}, size after 500/1000/2000 steps {sizes[497]}/{sizes[997]}/"
+          f"{sizes[1997]}")
+    assert gp.n_seen_ == 3000
+    assert gp.n_obs_ + gp.n_skipped_ + gp.n_dropped_ == 3000
+    if q == 1:  # the skip rule alone: sd <= sigma_n packs the interval with few points
+        assert gp.n_obs_ < 150 and gp.n_skipped_ > 2500
+    else:  # the cap: full, and every later informative observation replaced one
+        assert max(sizes) == gp.n_obs_ == cap and gp.n_dropped_ > 300
+    assert_matches_refit(gp, rng)
+    blo, bhi = random_boxes(rng, 400 if q == 1 else 200, lo, hi)
+    check_certified(gp, blo, bhi, 200 if q == 1 else 20, 21 if q == 1 else 9,
+                    f"stream-{q}d")
