@@ -31,6 +31,9 @@ __all__ = ["SAFETY", "Decision", "SafeController", "Episode", "build_episode", "
 
 SAFETY = None
 """Marker of a safety action ``pi_safe`` inside a saved plan."""
+ODE_POLICY_DT = 0.001
+"""Period (s) at which the ODE quadrotor plant samples the safety feedback law (the
+MuJoCo plants sample it every physics step); its certificate accounts for it."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,11 @@ class Decision:
     solve_s: float
     """Planning time of the step (s)."""
     events: tuple[str, ...]
+    certificate: object | None = None
+    """The return certificate of the plan in force (:mod:`safemm.certify`), if any."""
+    safety_offset: float | None = None
+    """When this step applies ``pi_safe`` from a certified plan: the time since the plan's
+    end at which the step ends (s), where the certificate's box predicts the state."""
 
 
 class SafeController:
@@ -63,13 +71,18 @@ class SafeController:
         ``pi_safe`` (:mod:`safemm.safety`).
     """
 
-    def __init__(self, planner: Planner, safety) -> None:
+    def __init__(self, planner: Planner, safety, *, start_certificate=None,
+                 terminal_certificate=None) -> None:
         self.planner = planner
         self.safety = safety
         self.plan: list = [SAFETY] * planner.horizon  # line 1: Pi_0 = {pi_safe, ...}
         self.committed = False
         self.last_mode: str | None = None
         self._best: dict[str, np.ndarray] = {}  # last best sequence of each problem
+        self.terminal_certificate = terminal_certificate
+        # the certificate of the plan in force, and the safety steps run after its end
+        self.certificate = start_certificate
+        self._since_end = 0
 
     def step(self, x, bound, sd_fn=None) -> Decision:
         """One pass of lines 3-11 of Algorithm 1 from the measured state ``x``."""
@@ -96,6 +109,7 @@ class SafeController:
             self._best["goal"] = res.inputs
             if res.feasible:
                 self.plan, self.committed, mode, result = list(res.inputs), True, "goal", res
+                self.certificate, self._since_end = None, 0
                 events.append(f"goal plan certified (cost {res.cost:.3g}); executing it whole")
             else:
                 res = self.planner.solve(  # line 7
@@ -106,6 +120,9 @@ class SafeController:
                 self._best["explore"] = res.inputs
                 if res.feasible:
                     self.plan, mode, result = list(res.inputs), "explore", res  # line 9
+                    self.certificate = (res.certificate if res.certificate is not None
+                                        else self.terminal_certificate)
+                    self._since_end = 0
                 else:
                     self.plan = self.plan[1:] + [SAFETY]  # line 11
                     mode = "fallback"
@@ -118,10 +135,14 @@ class SafeController:
         self.last_mode = mode
         first = self.plan[0]
         action = self.safety if first is SAFETY else np.asarray(first, float)
+        offset = None
+        if first is SAFETY:
+            self._since_end += 1
+            offset = self._since_end * self.planner.h
         if first is SAFETY and getattr(self.safety, "hold", "step") == "step":
             action = self.safety(x)
         return Decision(mode, action, list(self.plan), result, tuple(tried),
-                        time.perf_counter() - t0, tuple(events))
+                        time.perf_counter() - t0, tuple(events), self.certificate, offset)
 
     def _shifted(self, mode: str, default):
         """The last best sequence of ``mode``'s problem shifted by one step."""
@@ -152,6 +173,8 @@ class Episode:
     info: RunInfo
     domain: Box
     cells: tuple[int, ...]
+    certifier: object | None = None
+    """The :class:`~safemm.certify.ReturnCertifier` of the safety controller, if any."""
 
 
 def _table_cells(domain: Box, cells) -> tuple[int, ...]:
@@ -180,6 +203,8 @@ def make_scenario_plant(scn, system):
     from safemm.plants import make_plant
 
     kw = {"system": system} if scn.plant == "ode" else {}
+    if scn.plant == "ode" and system.name == "quadrotor":
+        kw["policy_dt"] = ODE_POLICY_DT
     return make_plant(
         scn.plant,
         system.name,
@@ -235,9 +260,10 @@ def build_episode(scn, *, plant=None) -> Episode:
         residual=None if p.residual is None else np.asarray(p.residual, float),
         seed=scn.seed,
     )
-    wind = (lambda z: gp.predict(z)[0]) if system.name == "quadrotor" else None
-    safety = make_safety(system, scn.h, scn.input_box, scn.safe, wind=wind)
-    controller = SafeController(planner, safety)
+    safety = _make_safety(scn, system, gp, plant)
+    certifier, start_cert, terminal_cert = _certification(scn, system, safety, gp, domain, planner)
+    controller = SafeController(planner, safety, start_certificate=start_cert,
+                                terminal_certificate=terminal_cert)
     plane = (0, 1) if system.name == "car" else (0, 2)
     extra = ((2, 3),) if system.name == "car" else ((1, 3), (4, 5))
     from safemm.scenario import scenario_to_dict
@@ -267,7 +293,66 @@ def build_episode(scn, *, plant=None) -> Episode:
         mjcf_path=_scene_path(plant),
     )
     return Episode(scn, system, plant, gp, planner, controller, info, domain,
-                   _table_cells(domain, g.cells))
+                   _table_cells(domain, g.cells), certifier)
+
+
+def _certification(scn, system, safety, gp, domain, planner):
+    """The certifier of the scenario's safety controller, wired into the planner, and the
+    certificates of the start state and of a user's terminal box (a ``ValueError`` naming
+    the reason when the terminal box cannot be certified)."""
+    from safemm.certify import ReturnCertifier
+
+    cfg = scn.safety
+    if not cfg.certify:
+        return None, None, None
+    residual = None if scn.planner.residual is None else np.asarray(scn.planner.residual, float)
+    certifier = ReturnCertifier(system, safety, scn.unsafe, scn.safe, residual=residual,
+                                tau=cfg.tau, t_max=cfg.t_max)
+    bound = TabulatedBound.from_bound(gp, domain, _table_cells(domain, scn.gp.cells)) \
+        if scn.gp.bound != "reference" else gp
+    x0 = np.asarray(scn.x0, float)
+    start = certifier.certify(bound, x0[None], x0[None])[0]
+    terminal = None
+    if scn.terminal is not None:
+        terminal = certifier.certify(bound, scn.terminal.lo[None], scn.terminal.hi[None])[0]
+        if not terminal.certified:
+            raise ValueError(
+                f"the terminal box {scn.terminal!r} cannot be certified as a return set of the "
+                f"safety controller: {terminal.reason}"
+            )
+    else:
+        planner.certifier = certifier
+        planner.certify_top = cfg.top
+        planner.library = cfg.library
+        # explore plans end where the learner's bound is meaningful: the GP's domain on
+        # its inputs, the safe box on the other components
+        lo, hi = scn.safe.lo.copy(), scn.safe.hi.copy()
+        gi = list(system.gp_inputs)
+        lo[gi], hi[gi] = domain.lo, domain.hi
+        planner.region = Box(lo, hi)
+    return certifier, (start if start.certified else None), terminal
+
+
+def _make_safety(scn, system, gp, plant):
+    """The scenario's safety controller, fixed for the whole run: the quadrotor's hover
+    target is the start's ``(y, z)`` moved into the safe box by its margin, and its wind
+    feed-forward the initial GP mean there."""
+    if system.name != "quadrotor":
+        return make_safety(system, scn.h, scn.input_box, scn.safe)
+    s = scn.safety
+    if s.target is not None:
+        target = np.asarray(s.target, float)
+    else:
+        lo, hi = scn.safe.lo[[0, 2]], scn.safe.hi[[0, 2]]
+        mid = 0.5 * (lo + hi)
+        margin = np.minimum(0.5 * (hi - lo), s.margin)
+        target = np.clip(np.asarray(scn.x0, float)[[0, 2]], lo + margin, hi - margin)
+        target = np.where(np.isfinite(target), target, mid)
+    wind_ff = gp.predict(np.array([[target[1]]]))[0][0]
+    # the period at which the plant samples the law: its feedback period or physics step
+    dt = getattr(plant, "policy_dt", None) or getattr(plant, "dt", None) or ODE_POLICY_DT
+    return make_safety(system, scn.h, scn.input_box, scn.safe, wind_ff=wind_ff, target=target,
+                       sample_dt=dt)
 
 
 def _scene_path(plant) -> str | None:
@@ -477,6 +562,14 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> Ste
         else:
             one = ep.planner.rollout(x, bound, np.asarray(dec.action, float)[None, None])
             predicted = (one.lo[0, S], one.hi[0, S])
+    elif dec.certificate is not None and dec.safety_offset is not None:
+        # the safety law from a certified plan: the certificate's box at this time
+        predicted = dec.certificate.box_at(dec.safety_offset)
+    elif ep.certifier is not None and ep.certifier.kind == "law":
+        # no certificate in force: the law's sound one-step tube from the measured state
+        one = ep.certifier.tube(bound, np.asarray(x, float), info.h)
+        if one is not None:
+            predicted = one
     out = plant.step(dec.action)
     x_next = out.x
     checked = predicted is not None and bool(np.all(np.isfinite(predicted[0])))
@@ -486,9 +579,25 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> Ste
     unsafe_hit = bool(np.any(intersects_any(out.path, out.path, info.unsafe)))
     z_obs = np.full(len(system.gp_inputs), np.nan) if out.z_obs is None else out.z_obs
     w_obs = np.full(system.p, np.nan) if out.w_obs is None else out.w_obs
-    if out.z_obs is not None:
-        gp.update(out.z_obs, out.w_obs)  # one observation per step (section V)
     events = list(dec.events)
+    band_violation, band_excess = False, None
+    if out.z_obs is not None:
+        # the assumption the guarantee rests on: the observation inside the band the
+        # planner used, checked before the GP learns it
+        z = np.asarray(out.z_obs, float)[None]
+        blo, bhi = (np.asarray(v, float)[0] for v in bound.box_bounds(z, z))
+        w = np.asarray(out.w_obs, float)
+        band_excess = np.maximum(blo - w, 0.0) + np.maximum(w - bhi, 0.0)
+        band_violation = bool(np.any(band_excess > 0))
+        if band_violation:
+            names = ", ".join(
+                f"{nm}={w[i]:.4g} outside [{blo[i]:.4g}, {bhi[i]:.4g}]"
+                for i, nm in enumerate(system.disturbance_names) if band_excess[i] > 0
+            )
+            events.append(f"BAND: observation at {z[0].tolist()} lies outside the planner's band: "
+                          f"{names}; certified return sets are forgotten")
+            ep.planner.reset_library()
+        gp.update(out.z_obs, out.w_obs)  # one observation per step (section V)
     if checked and not contained:
         events.append(f"containment violated at step {k}: state left the predicted box")
     if unsafe_hit:
@@ -526,6 +635,10 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> Ste
         observation_w=w_obs,
         events=tuple(events),
         containment_checked=checked,
+        band_violation=band_violation,
+        band_excess=band_excess,
+        return_certified=(None if ep.certifier is None or dec.mode == "goal"
+                          else dec.certificate is not None),
     )
 
 
@@ -542,6 +655,10 @@ def _summary(ep: Episode, records: list[StepRecord], *, reached: bool, interrupt
         "unsafe_entries": sum(r.unsafe_hit for r in records),
         "modes": modes,
         "first_goal_step": first_goal,
+        "safe": not any(r.unsafe_hit for r in records),
+        "fallback_steps": modes["fallback"],
+        "band_violations": sum(r.band_violation for r in records),
+        "return_certified_steps": sum(bool(r.return_certified) for r in records),
         "containment": {
             "checked": sum(r.containment_checked for r in records),
             "violations": sum(r.containment_checked and not r.contained for r in records),

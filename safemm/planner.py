@@ -102,6 +102,11 @@ class PlanResult:
     """Wall time (s)."""
     evaluated: int
     """Number of sequences rolled out."""
+    certificate: object | None = None
+    """Explore plans with a certifier: the :class:`~safemm.certify.ReturnCertificate` of
+    the plan's final box (every state after the plan's last action)."""
+    certified_boxes: int = 0
+    """Final boxes sent to :func:`~safemm.certify.certify_return` during the solve."""
 
 
 @dataclass
@@ -143,6 +148,16 @@ class Planner:
     search: SearchConfig = field(default_factory=SearchConfig)
     residual: np.ndarray | None = None
     seed: int = 0
+    certifier: object | None = None
+    """A :class:`~safemm.certify.ReturnCertifier`: explore plans must then end in a box it
+    certifies (Assumption 1 proved from the plan's end), instead of inside ``safe``."""
+    certify_top: int = 4
+    """Feasible candidates certified per search iteration, best cost first."""
+    library: bool = True
+    """Reuse certified boxes: a final box inside one is certified without a new proof."""
+    region: Box | None = None
+    """With a certifier: the box explore plans must end in besides being certified (where
+    the learner's bound is meaningful); None: anywhere."""
 
     def __post_init__(self) -> None:
         n = self.system.n
@@ -170,6 +185,66 @@ class Planner:
         self._goal_dims = _dims(self.cost.goal_dims, n)
         self._explore_dims = _dims(self.cost.explore_dims or self.cost.goal_dims, n)
         self._cgoal = self.goal.center
+        self._lib_lo = np.zeros((0, n))
+        self._lib_hi = np.zeros((0, n))
+        self._lib_cert: list = []
+        self._free = Box(np.full(n, -np.inf), np.full(n, np.inf))
+
+    # -- certified return sets -----------------------------------------------------------
+    def reset_library(self) -> None:
+        """Forget the certified boxes (after an observation outside the band they used)."""
+        n = self.system.n
+        self._lib_lo, self._lib_hi, self._lib_cert = np.zeros((0, n)), np.zeros((0, n)), []
+
+    @property
+    def library_size(self) -> int:
+        """Number of certified boxes kept."""
+        return len(self._lib_cert)
+
+    def _from_library(self, lo, hi):
+        """The library certificate whose box holds ``[lo, hi]``, or None."""
+        if not len(self._lib_cert):
+            return None
+        inside = np.all((self._lib_lo <= lo) & (hi <= self._lib_hi), axis=1)
+        return self._lib_cert[int(np.argmax(inside))] if inside.any() else None
+
+    def certify_final(self, bound, lo, hi) -> list:
+        """Certificates of final boxes ``[lo, hi]`` (``(N, n)``): from the library, or
+        proved now (each also tried inflated by half its width and 2 % of the state's
+        scale, so that the library covers later plans that end nearby)."""
+        out: list = [None] * len(lo)
+        todo = []
+        for i in range(len(lo)):
+            c = self._from_library(lo[i], hi[i]) if self.library else None
+            if c is not None:
+                out[i] = c
+            else:
+                todo.append(i)
+        if not todo:
+            return out
+        blo, bhi = lo[todo], hi[todo]
+        if self.library:
+            c = 0.5 * (blo + bhi)
+            r = 0.5 * (bhi - blo)
+            scale = np.where(np.isfinite(self.safe.width), 0.02 * self.safe.width, 0.02)
+            r2 = 1.5 * r + scale
+            certs = self.certifier.certify(bound, np.vstack([c - r2, blo]), np.vstack([c + r2, bhi]))
+            big, own = certs[: len(todo)], certs[len(todo):]
+        else:
+            big, own = [None] * len(todo), self.certifier.certify(bound, blo, bhi)
+        for k, i in enumerate(todo):
+            if big[k] is not None and big[k].certified:
+                self._lib_lo = np.vstack([self._lib_lo, c[k] - r2[k]])
+                self._lib_hi = np.vstack([self._lib_hi, c[k] + r2[k]])
+                self._lib_cert.append(big[k])
+                out[i] = big[k]
+            else:
+                out[i] = own[k]
+                if own[k].certified and self.library:
+                    self._lib_lo = np.vstack([self._lib_lo, blo[k]])
+                    self._lib_hi = np.vstack([self._lib_hi, bhi[k]])
+                    self._lib_cert.append(own[k])
+        return out
 
     # -- evaluation ---------------------------------------------------------------------
     def rollout(self, x, bound: DisturbanceBound, inputs) -> Tube:
@@ -234,7 +309,10 @@ class Planner:
         Returns ``(tube, violation, cost)``; ``cost`` is ``inf`` where infeasible. Uses
         the compiled scoring twin when the rollout ran compiled.
         """
-        target = self.goal if mode == "goal" else self.safe
+        if mode == "goal":
+            target = self.goal
+        else:
+            target = (self.region or self._free) if self.certifier is not None else self.safe
         tube = self.rollout(x, bound, batch)
         compiled = (
             tube.method == "certified" and hasattr(self.system, "kernel")
@@ -305,6 +383,10 @@ class Planner:
         std = np.broadcast_to(0.35 * self._uw, (d, m)).copy()
         best = (np.inf, np.inf, None)  # (violation, cost, inputs)
         best_tube = None
+        best_cert = None
+        n_cert = 0
+        returns = mode == "explore" and self.certifier is not None
+        pool: dict = {}  # feasible candidates seen: inputs bytes -> (cost, inputs, tube)
         extra = [s for s in (seeds or []) if s is not None]
         if warm is not None:
             extra.append(mean.copy())
@@ -326,6 +408,8 @@ class Planner:
                     batch[-1] = best[2]
                 tube, viol, cost = self.evaluate(x, bound, batch, mode, sd_fn)
                 evaluated += len(batch)
+                if returns:
+                    self._keep_feasible(pool, batch, tube, viol, cost)
                 # Lexicographic score: feasible first (by cost), then by violation.
                 order = np.lexsort((cost, viol))
                 i = order[0]
@@ -351,8 +435,13 @@ class Planner:
                 mean = best[2].copy()
                 std = np.maximum(0.1 * self._uw, cfg.min_std * self._uw) * np.ones_like(mean)
                 rounds.append((cfg.polish_candidates, cfg.polish_iterations, cfg.polish_iterations))
+        if returns and best[0] <= 0.0:
+            # the terminal constraint: the final box must be a certified return set; the
+            # cheapest feasible candidates are certified, a few at a time
+            best, best_tube, best_cert, n_cert = self._certify_pool(bound, pool)
         feasible = bool(best[0] <= 0.0)
         status = "certified" if feasible else (
+            "return not certified" if returns and n_cert else
             "uncertified" if best_tube is not None and not best_tube.certified[0] else "infeasible"
         )
         return PlanResult(
@@ -366,7 +455,45 @@ class Planner:
             violation=float(best[0]),
             solve_s=time.perf_counter() - t0,
             evaluated=evaluated,
+            certificate=best_cert if feasible else None,
+            certified_boxes=n_cert,
         )
+
+    POOL = 24
+    """Feasible candidates kept per explore solve for the return certification."""
+    CERTIFY_ROUNDS = 2
+    """Rounds of ``certify_top`` candidates tried before an explore solve gives up."""
+
+    def _keep_feasible(self, pool: dict, batch, tube, viol, cost) -> None:
+        """Add the batch's feasible candidates to ``pool`` (the cheapest :data:`POOL`)."""
+        feas = np.flatnonzero(viol <= 0.0)
+        for i in feas[np.argsort(cost[feas], kind="stable")][: self.POOL]:
+            key = batch[i].tobytes()
+            if key not in pool:
+                pool[key] = (float(cost[i]), batch[i].copy(), tube.select(int(i)))
+        if len(pool) > self.POOL:
+            for key in sorted(pool, key=lambda k: pool[k][0])[self.POOL:]:
+                del pool[key]
+
+    def _certify_pool(self, bound, pool: dict):
+        """The cheapest candidate of ``pool`` whose final box is a certified return set:
+        ``(best, tube, certificate, boxes sent)`` with ``best = (violation, cost, inputs)``;
+        the violation is ``1e-3`` (just infeasible) when none is certified."""
+        ranked = sorted(pool.values(), key=lambda e: e[0])
+        sent = 0
+        for r in range(self.CERTIFY_ROUNDS):
+            chunk = ranked[r * self.certify_top:(r + 1) * self.certify_top]
+            if not chunk:
+                break
+            lo = np.stack([e[2].lo[0, -1] for e in chunk])
+            hi = np.stack([e[2].hi[0, -1] for e in chunk])
+            certs = self.certify_final(bound, lo, hi)
+            sent += len(chunk)
+            for e, c in zip(chunk, certs):
+                if c is not None and c.certified:
+                    return (0.0, e[0], e[1]), e[2], c, sent
+        first = ranked[0]
+        return (1e-3, np.inf, first[1]), first[2], None, sent
 
     def _clip(self, seq) -> np.ndarray:
         s = np.asarray(seq, dtype=float)

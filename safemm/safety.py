@@ -1,30 +1,44 @@
-"""Safety controllers ``pi_safe`` of Assumption 1.
+"""Safety controllers ``pi_safe`` of Assumption 1, designed to be certified.
 
 A safety controller is a callable ``policy(x) -> u`` with ``u`` in ``U``. Its attribute
 ``hold`` says how the plant applies it:
 
 - ``"step"``: evaluated once at the step start and held for ``h`` (the car's brake, as in
   the reference);
-- ``"continuous"``: a feedback law evaluated by the plant at its own rate over the step
-  (the quadrotor's return-to-safety controller).
+- ``"continuous"``: a feedback law the plant samples and holds every ``sample_dt``
+  (its physics step; the quadrotor's station keeping).
+
+Assumption 1 is not assumed: :func:`safemm.certify.certify_return` proves, from a box of
+states and the current disturbance bound, that the closed loop under ``pi_safe`` avoids
+every unsafe box for all future time. Each controller here carries what its certificate
+needs: :class:`QuadReturn` a closed-loop model whose box Jacobian is enclosed by interval
+arithmetic (:mod:`safemm.interval`), :class:`Brake` a stopping-distance bound.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from safemm.box import Box
+from safemm.interval import NUMPY_OPS
 from safemm.systems import System
 
-__all__ = ["Brake", "QuadReturn", "make_safety"]
+__all__ = ["Brake", "QuadReturn", "make_safety", "wrap_angle"]
+
+
+def wrap_angle(theta):
+    """``theta`` wrapped into ``[-pi, pi)`` (rad)."""
+    return (np.asarray(theta, float) + np.pi) % (2 * np.pi) - np.pi
 
 
 @dataclass(frozen=True)
 class Brake:
-    """The car's safety action: ``a = -v / h`` saturated to ``U``, ``delta = 0``."""
+    """The car's safety action: ``a = -v / h`` saturated to ``U``, ``delta = 0``, held for
+    a step. With ``delta = 0`` the heading is frozen (eq. (13), ``beta(0) = 0``) and the
+    speed decays geometrically, so the car comes to rest within a stopping distance that
+    :meth:`stopping` bounds."""
 
     h: float
     """Control step (s)."""
@@ -33,24 +47,85 @@ class Brake:
     hold: str = "step"
 
     def __call__(self, x) -> np.ndarray:
+        x = np.asarray(x, float)
         a = np.clip(-x[3] / self.h, self.input_box.lo[0], self.input_box.hi[0])
         return np.array([a, 0.0])
+
+    def stopping(self, v_max: float, w_lo: float, w_hi: float, residual=None,
+                 max_steps: int = 10_000) -> np.ndarray | None:
+        """Sound bounds on ``|v|`` at the step ends of a brake from ``|v| <= v_max``.
+
+        The lost share ``w = g(X, Y)`` is only known to lie in ``[w_lo, w_hi]`` along the
+        way. Over a step the held ``a = sat(-v_k / h)`` gives
+        ``v_{k+1} = v_k + a int_0^h (1 - w) dt``: unsaturated, ``|v_{k+1}| <= rho |v_k|``
+        with ``rho = max(|w_lo|, |w_hi|)``; saturated (``|v_k| > a_max h``),
+        ``|v_{k+1}| <= max(|v_k| - (1 - w_hi) a_max h, (1 - w_lo) a_max h - |v_k|)``;
+        within the step ``|v| <= |v_k|`` (the speed moves linearly towards, and at most
+        ``|w| |v_k|`` past, zero). ``residual`` ``(r_v, r_xy)`` is a model-error bound
+        *relative to the speed* (per unit of speed: ``r_v`` m/s^2 and ``r_xy`` m/s of error
+        per m/s), as measured for the MuJoCo car (``models/README.md``); it adds
+        ``r_v h |v_k|`` per step.
+
+        Returns
+        -------
+        ndarray or None
+            ``V_0 = v_max, V_1, ...`` until ``V_k`` is below ``1e-9 v_max``, the last entry
+            being the geometric tail ``V_K / (1 - rho)`` summed (so that
+            ``h * sum(V)`` bounds the distance travelled); None when the brake cannot be
+            shown to stop (``rho >= 1`` or ``w_hi >= 1``).
+        """
+        r_v = 0.0 if residual is None else float(residual[0])
+        rho = max(abs(w_lo), abs(w_hi)) + r_v * self.h
+        a_max = min(-self.input_box.lo[0], self.input_box.hi[0])
+        if rho >= 1.0 or w_hi >= 1.0 or a_max <= 0:
+            return None
+        out = [float(v_max)]
+        v = float(v_max)
+        for _ in range(max_steps):
+            if v <= 1e-9 * max(v_max, 1e-300):
+                break
+            if v <= a_max * self.h:
+                out.append(v * rho / (1.0 - rho))  # geometric tail, summed
+                return np.array(out)
+            v = max(v - (1.0 - w_hi) * a_max * self.h, (1.0 - w_lo) * a_max * self.h - v, 0.0)
+            v += r_v * self.h * out[-1]
+            out.append(v)
+        else:
+            return None
+        return np.array(out)
 
 
 @dataclass(frozen=True)
 class QuadReturn:
-    """Brings the planar quadrotor back to a hover point inside the safe box and keeps it
-    there: a cascaded PD law with the learned wind as feed-forward.
+    """Station keeping for the planar quadrotor at a hover point inside the safe box,
+    built to be certified (:mod:`safemm.certify`).
 
-    Outer loop: desired accelerations ``a_y = -k_p (y - y_ref) - k_d v_y``,
-    ``a_z = -k_pz (z - z_ref) - k_dz v_z``; the thrust vector that produces them against
-    gravity and the wind estimate ``(w1, w2)`` (eq. (23)) is
-    ``F = (a_y - w1, a_z + a_g - w2)``, giving the roll target
-    ``theta_ref = atan2(-F_y, F_z)`` (bounded by ``max_tilt``) and the thrust
-    ``u1 = F_z / cos(theta) * max(cos(theta - theta_ref), 0)`` (vertical priority, faded
-    out when the vehicle is far from its roll target, saturated). Inner loop:
-    ``u2 = -k_theta (theta - theta_ref) - k_omega omega`` saturated to ``U``.
-    Evaluated continuously by the plant (``hold = "continuous"``).
+    A backstepping design around the trim ``theta_e = atan2(w1_ff, F0)``,
+    ``F0 = a_g - w2_ff``, in the error coordinates (``phi = theta - theta_e``,
+    ``g = F0 / cos^2 theta_e``, ``ey = Y tanh((y - y_ref) / Y)``,
+    ``ez = Z tanh((z - z_ref) / Z)``)::
+
+        e1 = ey                         e5 = ez
+        e2 = vy + p1 ey                 e6 = vz + p5 ez
+        e3 = -g phi + p1 vy + p2 e2
+        e4 = -g omega - (p1 + p2) g phi + p1 p2 vy + p3 e3
+
+    whose linearised closed loop is ``e1' = -p1 e1 + e2``, ..., ``e4' = -p4 e4``,
+    ``e5' = -p5 e5 + e6``, ``e6' = -p6 e6``, up to the wind's deviation from the
+    feed-forward: upper bidiagonal with positive couplings, so its box embedding is
+    exact and contracts (Metzler and Hurwitz), which is what the certificate needs.
+    The roll input is the linear law
+    ``u2 = (-(p1+p2) g omega - p1 p2 g phi - p3^2 e3 + (p3+p4) e4) / g``, clipped to ``U``
+    (the certificate only admits boxes on which it is not clipped, where the closed loop
+    is then exactly the unclipped one); the vertical acceleration a smooth saturation
+    (``ssat``: ``r tanh(a / r)``, slope 1 at 0) ``a_z = ssat(-p6 e6 - p5 vz)`` into
+    ``(-(F0 - m_dn), a_up)`` and the thrust ``u1 = (F0 + a_z) / cos(theta)``, so that
+    ``vz' = a_z + g2 - w2_ff`` exactly while ``|theta| < pi/2`` (eq. (23)) and ``u1 > 0``.
+    ``theta`` enters wrapped into ``[-pi, pi)``: ``2 pi - 0.07`` is treated as ``-0.07``.
+
+    The wind feed-forward ``(w1_ff, w2_ff)`` is a constant fixed when the controller is
+    built (the GP mean at the hover altitude): the law certified is the law applied, for
+    the whole run.
     """
 
     target: np.ndarray
@@ -59,45 +134,154 @@ class QuadReturn:
     """``U``."""
     a_g: float = 9.81
     """Gravity (m/s^2)."""
-    wind: Callable[[np.ndarray], np.ndarray] | None = None
-    """Wind estimate ``z (..., 1) -> (..., 2)`` (the GP mean), None for none."""
-    k_p: float = 1.0
-    """Horizontal position gain (1/s^2)."""
-    k_d: float = 2.0
-    """Horizontal velocity gain (1/s)."""
-    k_pz: float = 4.0
-    """Altitude gain (1/s^2)."""
-    k_dz: float = 4.0
-    """Vertical velocity gain (1/s)."""
-    k_theta: float = 25.0
-    """Roll gain (1/s^2)."""
-    k_omega: float = 8.0
-    """Roll-rate gain (1/s)."""
-    max_tilt: float = 0.8
-    """Bound on the roll target (rad)."""
+    wind_ff: tuple[float, float] = (0.0, 0.0)
+    """Constant wind feed-forward ``(w1_ff, w2_ff)`` (m/s^2)."""
+    poles: tuple[float, ...] = (0.8, 1.6, 3.2, 6.0, 0.8, 2.4)
+    """``p1..p4`` of the lateral and ``p5, p6`` of the vertical error dynamics (1/s)."""
+    y_span: float = 2.0
+    """``Y``: horizontal error beyond which the position term saturates (m)."""
+    z_span: float = 2.0
+    """``Z``: vertical error beyond which the position term saturates (m)."""
+    m_dn: float = 1.5
+    """Thrust kept in reserve when descending: ``F0 + a_z > m_dn`` (m/s^2)."""
+    a_up: float = 15.0
+    """Bound on the commanded upward acceleration (m/s^2)."""
+    sample_dt: float = 0.001
+    """Period at which the plant samples and holds the law (s); the certificate accounts
+    for it."""
     hold: str = "continuous"
+    state_scale: tuple[float, ...] = field(default=(1.0, 1.0, 1.0, 1.0, 0.3, 1.0))
+    """Typical size of each state component (state units), which shapes the certified
+    invariant box (:mod:`safemm.certify`)."""
+
+    def __post_init__(self) -> None:
+        f0 = self.a_g - self.wind_ff[1]
+        if not f0 > self.m_dn:
+            raise ValueError(
+                f"the wind feed-forward w2_ff = {self.wind_ff[1]:g} leaves no thrust margin: "
+                f"a_g - w2_ff = {f0:g} must exceed m_dn = {self.m_dn:g}"
+            )
+        if len(self.poles) != 6 or not all(np.isfinite(p) and p > 0 for p in self.poles):
+            raise ValueError(f"QuadReturn.poles must be six positive numbers, got {self.poles!r}")
+        for name in ("y_span", "z_span", "m_dn", "a_up", "sample_dt"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"QuadReturn.{name} must be positive and finite, got {v!r}")
+
+    @property
+    def trim(self) -> float:
+        """Trim roll ``theta_e`` that balances the feed-forward wind (rad)."""
+        return float(np.arctan2(self.wind_ff[0], self.a_g - self.wind_ff[1]))
+
+    @property
+    def equilibrium(self) -> np.ndarray:
+        """The hover state the law holds under the feed-forward wind."""
+        return np.array([self.target[0], 0.0, self.target[1], 0.0, self.trim, 0.0])
+
+    def coordinates(self) -> np.ndarray:
+        """The linear part of the error coordinates ``e = T (x - x_e)`` (``(6, 6)``)."""
+        p1, p2, p3, _, p5, _ = self.poles
+        g = self._gain()
+        t = np.zeros((6, 6))
+        t[0, 0] = 1.0
+        t[1] = [p1, 1.0, 0, 0, 0, 0]
+        t[2] = p2 * t[1] + np.array([0, p1, 0, 0, -g, 0])
+        t[3] = p3 * t[2] + np.array([0, p1 * p2, 0, 0, -(p1 + p2) * g, -g])
+        t[4, 2] = 1.0
+        t[5] = [0, 0, p5, 1.0, 0, 0]
+        return t
+
+    def _gain(self) -> float:
+        f0 = self.a_g - self.wind_ff[1]
+        return f0 / np.cos(self.trim) ** 2
+
+    def _vertical(self, z, vz, ops):
+        p5, p6 = self.poles[4], self.poles[5]
+        f0 = self.a_g - self.wind_ff[1]
+        ez = self.z_span * ops.tanh((z - self.target[1]) * (1.0 / self.z_span))
+        e6 = vz + ez * p5
+        a_z = ops.ssat(e6 * (-p6) - vz * p5, -(f0 - self.m_dn), self.a_up)
+        return a_z, f0
+
+    def law(self, x, ops):
+        """The control law on ``x`` (a sequence of six numbers, arrays or
+        :class:`~safemm.interval.Dual`, with ``theta`` already wrapped); returns
+        ``(u1, u2)``."""
+        y, vy, z, vz, th, om = x
+        p1, p2, p3, p4 = self.poles[:4]
+        a_z, f0 = self._vertical(z, vz, ops)
+        u1 = (a_z + f0) / ops.cos(th)
+        g = self._gain()
+        phi = th - self.trim
+        ey = self.y_span * ops.tanh((y - self.target[0]) * (1.0 / self.y_span))
+        e2 = vy + ey * p1
+        e3 = phi * (-g) + vy * p1 + e2 * p2
+        e4 = om * (-g) + phi * (-(p1 + p2) * g) + vy * (p1 * p2) + e3 * p3
+        raw = (om * (-(p1 + p2) * g) + phi * (-p1 * p2 * g) + e3 * (-p3 * p3)
+               + e4 * (p3 + p4)) * (1.0 / g)
+        return u1, raw
+
+    def closed_loop(self, x, w, ops):
+        """``x' = f(x, pi(x), w)`` of eq. (23) under this law, in simplified form: the
+        thrust's ``1 / cos(theta)`` cancels the body axis' ``cos(theta)``, so
+        ``vz' = a_z + w2 - w2_ff`` and ``vy' = -(F0 + a_z) tan(theta) + w1`` (valid for
+        ``|theta| < pi/2``; ``tests/test_certify.py`` checks it against
+        ``f(x, pi(x), w)``). Writing it so keeps interval evaluation from losing the
+        cancellation."""
+        y, vy, z, vz, th, om = x
+        a_z, f0 = self._vertical(z, vz, ops)
+        _, u2 = self.law(x, ops)
+        return [vy, -((a_z + f0) * ops.tan(th)) + w[0], vz, a_z + (w[1] - self.wind_ff[1]),
+                om, u2]
+
+    def input_range(self, lo, hi):
+        """Ranges of the law's ``u1`` and unsaturated ``u2`` over boxes ``[lo, hi]``
+        (``(N, 6)``, ``theta`` wrapped, ``|theta| < pi/2``): ``(u_lo, u_hi)`` of shape
+        ``(N, 2)``. Where they lie in ``U`` the plant applies the law unclipped."""
+        from safemm.interval import DUAL_OPS, variables
+
+        u1, u2 = self.law(variables(lo, hi), DUAL_OPS)
+        return np.stack([u1.lo, u2.lo], 1), np.stack([u1.hi, u2.hi], 1)
 
     def __call__(self, x) -> np.ndarray:
-        y, vy, z, vz, th, om = x
-        w1, w2 = (0.0, 0.0) if self.wind is None else np.asarray(self.wind(np.array([[z]])))[0]
-        ay = -self.k_p * (y - self.target[0]) - self.k_d * vy
-        az = -self.k_pz * (z - self.target[1]) - self.k_dz * vz
-        fy, fz = ay - w1, az + self.a_g - w2
-        fz = max(fz, 0.5)
-        th_ref = float(np.clip(np.arctan2(-fy, fz), -self.max_tilt, self.max_tilt))
-        # vertical priority: the thrust that gives fz at the current tilt, faded out when
-        # the vehicle is far from its roll target
-        u1 = fz / max(np.cos(th), 0.3) * max(np.cos(th - th_ref), 0.0)
-        u2 = -self.k_theta * (th - th_ref) - self.k_omega * om
+        x = np.asarray(x, float)
+        xw = list(x)
+        xw[4] = float(wrap_angle(x[4]))
+        if abs(xw[4]) >= 0.5 * np.pi:
+            # upside down: the thrust law does not apply; level the vehicle first
+            u2 = -8.0 * (2.0 * xw[4] + xw[5])
+            u1 = max(self.input_box.lo[0], 0.0)
+            return np.array([u1, float(np.clip(u2, self.input_box.lo[1], self.input_box.hi[1]))])
+        u1, u2 = self.law(xw, NUMPY_OPS)
         lo, hi = self.input_box.lo, self.input_box.hi
-        return np.array([np.clip(u1, lo[0], hi[0]), np.clip(u2, lo[1], hi[1])])
+        # the inputs leave U only in states the certificate rejects; clip for the plant
+        return np.array([float(np.clip(u1, lo[0], hi[0])), float(np.clip(u2, lo[1], hi[1]))])
 
 
-def make_safety(system: System, h: float, input_box: Box, safe: Box, wind=None):
-    """The built-in safety controller of ``system``."""
+def make_safety(system: System, h: float, input_box: Box, safe: Box, *, wind_ff=(0.0, 0.0),
+                target=None, sample_dt: float = 0.001):
+    """The built-in safety controller of ``system``.
+
+    Parameters
+    ----------
+    wind_ff : (float, float)
+        Quadrotor: constant wind feed-forward (m/s^2).
+    target : (float, float), optional
+        Quadrotor: hover point ``(y, z)`` (m); default the centre of the safe box's
+        ``(y, z)``.
+    sample_dt : float
+        Quadrotor: period at which the plant samples the law (s).
+    """
     if system.name == "car":
         return Brake(h, input_box)
     if system.name == "quadrotor":
         c = safe.center
-        return QuadReturn(np.array([c[0], c[2]]), input_box, system.params.a_g, wind)
+        tgt = np.array([c[0], c[2]] if target is None else target, float)
+        if tgt.shape != (2,) or not np.all(np.isfinite(tgt)):
+            raise ValueError(f"the hover target must be two finite numbers (y, z), got {target!r}")
+        point = np.array([tgt[0], 0.0, tgt[1], 0.0, 0.0, 0.0])
+        if not safe.contains(point):
+            raise ValueError(f"the hover target (y, z) = {tgt.tolist()} lies outside the safe box")
+        return QuadReturn(tgt, input_box, system.params.a_g,
+                          (float(wind_ff[0]), float(wind_ff[1])), sample_dt=float(sample_dt))
     raise ValueError(f"no built-in safety controller for system {system.name!r}")

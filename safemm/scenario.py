@@ -48,6 +48,7 @@ __all__ = [
     "GPConfig",
     "CostConfig",
     "PlannerConfig",
+    "SafetyConfig",
     "Scenario",
     "load_scenario",
     "builtin_scenarios",
@@ -367,6 +368,52 @@ class PlannerConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class SafetyConfig:
+    """The safety controller ``pi_safe`` and how its return sets are certified
+    (:mod:`safemm.safety`, :mod:`safemm.certify`)."""
+
+    certify: bool = True
+    """Explore plans must end in a box from which ``pi_safe`` is certified to avoid every
+    unsafe box for all time (:func:`~safemm.certify.certify_return`). False: the paper's
+    terminal constraint only (the final box inside the safe or terminal box), with no
+    proof of Assumption 1."""
+    target: tuple[float, ...] | None = None
+    """Quadrotor: hover point ``(y, z)`` of the station keeping (m), inside the safe box.
+    None: the start's ``(y, z)`` moved into the safe box by ``margin``."""
+    margin: float = 1.0
+    """Quadrotor: distance of the default hover point from the safe box's faces (m),
+    at most half the box's width."""
+    tau: float = 0.05
+    """Sub-step of the certified closed-loop return tube (s)."""
+    t_max: float = 10.0
+    """Longest return a certificate may take (s)."""
+    top: int = 4
+    """Feasible candidates certified per search iteration, best cost first (1)."""
+    library: bool = True
+    """Keep the boxes certified so far and accept a plan whose final box lies inside one
+    without certifying it again (reset after an out-of-band observation)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.certify, bool) or not isinstance(self.library, bool):
+            raise ScenarioTypeError("safety.certify and safety.library must be true or false")
+        if self.target is not None:
+            t = _vector(self.target, "safety.target")
+            if len(t) != 2:
+                raise ScenarioError(f"safety.target must be (y, z), got {list(t)}")
+            object.__setattr__(self, "target", t)
+        for name in ("margin", "tau", "t_max"):
+            object.__setattr__(self, name, _positive(getattr(self, name), f"safety.{name}"))
+        if self.tau > self.t_max:
+            raise ScenarioError(f"safety.tau = {self.tau} exceeds safety.t_max = {self.t_max}")
+        if self.t_max / self.tau > 10_000:
+            raise ScenarioError(
+                f"safety.t_max / safety.tau = {self.t_max / self.tau:.0f} sub-steps is too many "
+                "(at most 10000)"
+            )
+        object.__setattr__(self, "top", _int(self.top, "safety.top", 1))
+
+
+@dataclass(frozen=True, kw_only=True)
 class Scenario:
     """One closed-loop task: system, plant, sets, learner, cost and planner.
 
@@ -424,6 +471,8 @@ class Scenario:
     """MPC cost."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """Planner settings."""
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    """Safety controller and return-set certification."""
     max_steps: int
     """Episode length limit in control steps (1)."""
     seed: int = 0
@@ -481,7 +530,8 @@ class Scenario:
                 for i, z in enumerate(_seq(self.initial_observations, "initial_observations"))
             ),
         )
-        for name, cls in (("gp", GPConfig), ("cost", CostConfig), ("planner", PlannerConfig)):
+        for name, cls in (("gp", GPConfig), ("cost", CostConfig), ("planner", PlannerConfig),
+                          ("safety", SafetyConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ScenarioTypeError(
                     f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}"
@@ -721,12 +771,13 @@ _TOP_REQUIRED = (
 )  # fmt: skip
 _TOP_OPTIONAL = (
     "description", "units", "system_params", "truth_seed", "scene", "physics_dt",
-    "seed", "input_box", "unsafe", "planner", "terminal",
+    "seed", "input_box", "unsafe", "planner", "terminal", "safety",
 )  # fmt: skip
 _GP_REQUIRED = ("sigma_f", "length_scale", "sigma_n", "domain_lo", "domain_hi")
 _GP_OPTIONAL = ("beta", "bound", "cells")
 _COST_REQUIRED = ("explore",)
 _COST_OPTIONAL = ("goal_dims", "explore_dims", "alpha", "altitude_index")
+_SAFETY_OPTIONAL = ("certify", "target", "margin", "tau", "t_max", "top", "library")
 _PLANNER_OPTIONAL = (
     "candidates", "iterations", "elite", "integrator", "residual", "polish_candidates",
     "polish_iterations",
@@ -823,6 +874,7 @@ def scenario_from_dict(data: dict) -> Scenario:
         gp["cells"] = (gp["cells"],) * q
     cost = _table(d["cost"], "cost", _COST_REQUIRED, _COST_OPTIONAL)
     planner = _table(d.get("planner", {}), "planner", (), _PLANNER_OPTIONAL)
+    safety = _table(d.get("safety", {}), "safety", (), _SAFETY_OPTIONAL)
     obs = []
     for _i, z in enumerate(_seq(d["initial_observations"], "initial_observations")):
         # a scalar is a 1-vector (the quadrotor's single GP input z)
@@ -836,7 +888,8 @@ def scenario_from_dict(data: dict) -> Scenario:
         k: d[k]
         for k in _TOP_REQUIRED + _TOP_OPTIONAL
         if k in d
-        and k not in ("gp", "cost", "planner", "safe", "goal", "unsafe", "input_box", "terminal")
+        and k not in ("gp", "cost", "planner", "safety", "safe", "goal", "unsafe", "input_box",
+                      "terminal")
     }
     kwargs.update(
         system_params=params,
@@ -852,6 +905,7 @@ def scenario_from_dict(data: dict) -> Scenario:
         gp=GPConfig(**gp),
         cost=CostConfig(**cost),
         planner=PlannerConfig(**planner),
+        safety=SafetyConfig(**safety),
     )
     return Scenario(**kwargs)
 
@@ -888,7 +942,7 @@ def scenario_to_dict(s: Scenario) -> dict:
                 for b in v
                 for dims in [[i for i in range(b.dim) if (b.lo[i], b.hi[i]) != (-np.inf, np.inf)]]
             ]
-        elif f.name in ("gp", "cost", "planner"):
+        elif f.name in ("gp", "cost", "planner", "safety"):
             sub = {g.name: getattr(v, g.name) for g in dataclasses.fields(v)}
             v = {k: list(x) if isinstance(x, tuple) else x for k, x in sub.items() if x is not None}
         elif f.name == "x0":

@@ -292,6 +292,15 @@ class PlanarQuadrotor(_Dims):
         ]
         return np.stack(np.broadcast_arrays(*out), axis=-1)
 
+    def field(self, x, u, w, ops):
+        """Eq. (23) on sequences of numbers, arrays or :class:`~safemm.interval.Dual`
+        (``ops``: :data:`~safemm.interval.NUMPY_OPS` or :data:`~safemm.interval.DUAL_OPS`);
+        the same formula as :meth:`f`, for inclusion functions."""
+        _, vy, _, vz, th, om = x
+        u1, u2 = u
+        return [vy, -(u1 * ops.sin(th)) + w[0], vz, u1 * ops.cos(th) + (w[1] - self.params.a_g),
+                om, u2]
+
     def d(self, x, u, w, xh, wh):
         """Decomposition of eq. (24)."""
         x, u, w = np.asarray(x, float), np.asarray(u, float), np.asarray(w, float)

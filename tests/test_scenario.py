@@ -19,6 +19,7 @@ from safemm.scenario import (
     CostConfig,
     GPConfig,
     PlannerConfig,
+    SafetyConfig,
     Scenario,
     ScenarioError,
     _uncovered_point,
@@ -512,13 +513,13 @@ def test_schema_doc_example_loads(tmp_path):
 
 def test_schema_doc_lists_every_key():
     text = DOCS.read_text()
-    classes = (Scenario, GPConfig, CostConfig, PlannerConfig)
+    classes = (Scenario, GPConfig, CostConfig, PlannerConfig, SafetyConfig)
     keys = {f.name for cls in classes for f in dataclasses.fields(cls)}
-    keys -= {"gp", "cost", "planner", "unsafe"}  # documented as tables
+    keys -= {"gp", "cost", "planner", "safety", "unsafe"}  # documented as tables
     keys |= {"dims", "lo", "hi"}
     missing = sorted(k for k in keys if f"| `{k}` |" not in text)
     assert not missing, f"docs/scenario_schema.md does not document {missing}"
-    for table in ("`[gp]`", "`[cost]`", "`[planner]`", "`[[unsafe]]`"):
+    for table in ("`[gp]`", "`[cost]`", "`[planner]`", "`[safety]`", "`[[unsafe]]`"):
         assert f"| {table} |" in text
 
 

@@ -1,0 +1,809 @@
+"""Certified return sets: Assumption 1 proved, not assumed.
+
+Theorem 1 of the paper needs, from wherever a plan may end, a safety controller
+``pi_safe`` that keeps the system out of every unsafe box for all future time
+(Assumption 1). :func:`certify_return` proves it for a box of states ``B`` and the
+current disturbance bound ``[w_lo, w_hi]`` (the GP band), with the same kind of sound
+reachability as the planner:
+
+Feedback laws (``hold = "continuous"``, e.g. :class:`~safemm.safety.QuadReturn`)
+    The closed loop ``x' = F(x, w) = f(x, pi(x), w)`` is integrated in the coordinates
+    ``z = T (x - x_e)`` that diagonalise its linearisation at the hover state ``x_e``
+    (real eigenvectors, or real and imaginary parts of complex ones), with a sound
+    *face-wise* step (Müller's theorem): over a sub-step of length ``tau``, the lower
+    face ``i`` moves with slope ``a_i`` when ``a_i <= G_i(z, w)`` for every ``z`` whose
+    ``i``-th component lies in the band the face sweeps and whose other components lie in
+    the sub-step's enclosure ``E``, and every ``w`` in the bound over ``E`` (likewise the
+    upper faces with ``b_i >=``). ``G_i`` is enclosed by the mean-value form
+    ``G_i(p) + J(E) (z - p)``, ``J = T (dF/dx) T^-1`` enclosed over ``E`` by interval
+    arithmetic with interval derivatives (:mod:`safemm.interval`). Evaluating each face
+    with its own coordinate fixed keeps the stabilising diagonal of the feedback that an
+    interval of ``pi_safe`` over the whole box loses (measured in
+    ``benchmarks/bench_certify.py``: in the state's own coordinates the boxes of a
+    PD-controlled double integrator cannot shrink at all, see ``tests/test_certify.py``).
+    The tube ends certified when a node box lies inside a box ``Z_inv`` around ``x_e``
+    on whose faces the field points inwards for every admissible ``w`` (Nagumo's
+    condition: ``Z_inv`` is forward invariant), and ``Z_inv`` lies in the safe box.
+    The plant samples the law every ``sample_dt``; the error this makes,
+    ``|pi(x_k) - pi(x(t))| <= sample_dt |d pi / dx| |x'|``, is added to the slopes.
+
+Step-held brakes (``hold = "step"``, :class:`~safemm.safety.Brake`)
+    The car comes to rest: :meth:`~safemm.safety.Brake.stopping` bounds the speed at
+    every step end and the distance travelled, with the heading frozen; the region swept
+    (the box widened by the stopping distance along the heading range) holds every future
+    state, and is found self-consistently with the bound of ``g`` over itself.
+
+Both certificates hold under the two assumptions of :mod:`safemm.reach`: the unknown
+function lies inside the bound's band, and the plant follows eq. (2) up to the
+``residual``. Every enclosure (not samples) is checked against every unsafe box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from safemm.box import Box, as_vector
+from safemm.interval import DUAL_OPS, NUMPY_OPS, imul, variables
+from safemm.reach import DisturbanceBound, intersects_any
+
+__all__ = ["ReturnCertificate", "ReturnCertifier", "certify_return"]
+
+_COORDINATES: dict = {}
+"""Coordinates found by :meth:`ReturnCertifier._setup_law`, by linearisation (the search
+takes about a second; a run builds one certifier, tests and campaigns many)."""
+
+SLACK = 0.3
+"""Share of the largest row's disturbance added to every row when shaping the invariant
+box, so that rows the disturbance does not reach directly keep a margin."""
+FACE_SPLITS = 3
+"""Parts each face of a candidate invariant box is cut into, per coordinate."""
+PAD = 1e-9
+"""Relative pad on every slope (floating-point rounding is not directed)."""
+INVARIANT_SCALES = tuple(float(s) for s in 8.0 * 0.85 ** np.arange(14))
+"""Multiples of the linear estimate of the invariant box tried, largest first."""
+
+
+@dataclass(frozen=True)
+class ReturnCertificate:
+    """Outcome of :func:`certify_return` for one box."""
+
+    certified: bool
+    """Whether every state of the box provably avoids every unsafe box for all time."""
+    reason: str
+    """Why not (empty when certified)."""
+    t: np.ndarray
+    """Node times from the box (s), shape ``(K + 1,)``."""
+    lo: np.ndarray
+    """Lower corners of the boxes holding every state at the node times, ``(K + 1, n)``."""
+    hi: np.ndarray
+    """Upper corners, ``(K + 1, n)``."""
+    enc_lo: np.ndarray
+    """Lower corners of the enclosures of every interval between nodes, ``(K, n)``."""
+    enc_hi: np.ndarray
+    """Upper corners, ``(K, n)``."""
+    final: Box | None
+    """A box holding every state after the last node (the invariant box, or the car's
+    rest region)."""
+
+    def __bool__(self) -> bool:
+        return bool(self.certified)
+
+    def box_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """A box holding every state at time ``t >= 0`` after the box (s)."""
+        if t < 0:
+            raise ValueError(f"t must be non-negative, got {t!r}")
+        k = int(np.searchsorted(self.t, t - 1e-12))
+        if k < len(self.t) and abs(self.t[k] - t) <= 1e-9:
+            return self.lo[k], self.hi[k]
+        if k >= len(self.t):
+            if self.final is None:
+                raise ValueError("the certificate holds no box after its last node")
+            return self.final.lo, self.final.hi
+        return self.enc_lo[k - 1], self.enc_hi[k - 1]
+
+
+def _failed(n: int, reason: str) -> ReturnCertificate:
+    e = np.zeros((0, n))
+    return ReturnCertificate(False, reason, np.zeros(1), e, e, e, e, None)
+
+
+class ReturnCertifier:
+    """Certifies return sets of one safety controller against one scenario's sets.
+
+    Parameters
+    ----------
+    system : System
+    safety : callable
+        ``pi_safe`` (:mod:`safemm.safety`): a :class:`~safemm.safety.QuadReturn`-like law
+        (``closed_loop``, ``law``, ``equilibrium``, ``sample_dt``) or a
+        :class:`~safemm.safety.Brake`-like step action (``stopping``).
+    unsafe : tuple of Box
+    safe : Box
+        The safe box; the feedback law's invariant box must lie in it.
+    residual : array_like, shape (n,), optional
+        Model-error bound (as for :func:`safemm.reach.reach_tube`).
+    tau : float
+        Sub-step of the closed-loop tube (s).
+    t_max : float
+        Longest return considered (s); a box that needs longer is not certified.
+    """
+
+    def __init__(self, system, safety, unsafe, safe: Box, *, residual=None, tau: float = 0.05,
+                 t_max: float = 10.0) -> None:
+        self.system = system
+        self.safety = safety
+        self.unsafe = tuple(unsafe)
+        self.safe = safe
+        self.residual = None if residual is None else as_vector(residual, "residual", system.n)
+        if not (np.isfinite(tau) and tau > 0):
+            raise ValueError(f"tau must be positive, got {tau!r}")
+        if not (np.isfinite(t_max) and t_max > 0):
+            raise ValueError(f"t_max must be positive, got {t_max!r}")
+        self.tau = float(tau)
+        self.t_max = float(t_max)
+        self.kind = "law" if hasattr(safety, "closed_loop") else (
+            "brake" if hasattr(safety, "stopping") else None
+        )
+        if self.kind is None:
+            raise TypeError(
+                f"cannot certify {type(safety).__name__}: a safety controller needs a "
+                "closed_loop model (feedback law) or a stopping bound (brake)"
+            )
+        self._inv: list = []
+        if self.kind == "law":
+            self._setup_law()
+
+    # -- feedback laws ------------------------------------------------------------------
+    def _field(self, x, w):
+        """Point evaluation of the closed loop, ``x`` ``(N, n)``, ``w`` ``(N, p)``."""
+        out = self.safety.closed_loop(list(x.T), list(w.T), NUMPY_OPS)
+        return np.stack(np.broadcast_arrays(*out), axis=-1)
+
+    def _setup_law(self) -> None:
+        """Coordinates ``z = T (x - x_e)`` for the law's certificate.
+
+        The linear estimate of the smallest invariant box under a disturbance bound
+        ``dw`` is ``r = (-M)^-1 |T J_w| dw`` in ``z`` (``M`` the Metzler part of
+        ``T A T^-1``, ``A`` the linearisation at the hover state ``x_e``; ``M`` Hurwitz
+        makes the box embedding contract), and its image in the states is ``|T^-1| r``.
+        ``T`` is chosen to make that image small relative to ``state_scale``: starting
+        from the eigenvectors of ``A`` (measured on the quadrotor: a hull of 6.2 scale units
+        in eigen-coordinates, 1.0 after the search, ``benchmarks/bench_certify.py``), a
+        derivative-free search (Powell) over ``T``. Any invertible ``T`` is sound; the search
+        only decides how tight the certificates are."""
+        from scipy.optimize import minimize
+
+        n = self.system.n
+        xe = np.asarray(self.safety.equilibrium, float)
+        we = np.asarray(self.safety.wind_ff, float)
+        (jxl, jxh), (jwl, jwh) = self._jac(xe[None], xe[None], we[None], we[None])
+        a = 0.5 * (jxl[0] + jxh[0])
+        jw = 0.5 * (jwl[0] + jwh[0])
+        sc = np.asarray(self.safety.state_scale, float)
+        dw = np.ones(jw.shape[1])
+        eye = np.eye(n, dtype=bool)
+        # linear model of the sample-and-hold error: |e| <= dt |df/du| |dpi/dx| |A| |x - x_e|
+        self.x_e = xe
+        s_lin = self._sampling_gain(xe[None], xe[None], we[None], we[None])[0] @ np.abs(a)
+        self.s_lin = s_lin
+
+        def metzler(t, v):
+            g = t @ a @ v
+            return np.where(eye, g, np.abs(g)) + np.abs(t) @ s_lin @ np.abs(v)
+
+        def hull(t_flat):
+            t = t_flat.reshape(n, n)
+            try:
+                v = np.linalg.inv(t)
+            except np.linalg.LinAlgError:
+                return 1e9
+            m = metzler(t, v)
+            if not np.all(np.isfinite(m)) or np.max(np.linalg.eigvals(m).real) >= -1e-3:
+                return 1e9
+            d = np.abs(t @ jw) @ dw
+            r = -np.linalg.solve(m, d + SLACK * np.max(d))
+            if np.any(r < 0):
+                return 1e9
+            return float(np.max((np.abs(v) @ r) / sc))
+
+        lam, vec = np.linalg.eig(a)
+        if np.max(lam.real) >= 0:
+            raise ValueError(
+                "the safety law's linearised closed loop is not stable: eigenvalues "
+                f"{np.round(lam, 3).tolist()}"
+            )
+        # a real basis: real eigenvectors, and real and imaginary parts of complex pairs
+        cols, k, order = [], 0, np.argsort(lam.real + 1e-9 * lam.imag)
+        while len(cols) < n:
+            i = order[k]
+            if abs(lam[i].imag) > 1e-9:
+                cols += [vec[:, i].real, vec[:, i].imag]
+                k += 2
+            else:
+                cols.append(vec[:, i].real)
+                k += 1
+        vec = np.stack(cols[:n], axis=1)
+        key = (type(self.safety).__name__, np.round(a, 6).tobytes(), np.round(jw, 6).tobytes(),
+               sc.tobytes())
+        t = _COORDINATES.get(key)
+        if t is None:
+            if hasattr(self.safety, "coordinates"):
+                # the law's own error coordinates, designed for this
+                t = np.asarray(self.safety.coordinates(), float)
+            else:
+                v0 = vec / np.max(np.abs(vec) / sc[:, None], axis=0)
+                t0 = np.linalg.inv(v0)
+                t0 = t0 / np.linalg.norm(t0 * sc[None, :], axis=1)[:, None]
+                res = minimize(hull, t0.ravel(), method="Powell",
+                               options={"maxfev": 6000, "xtol": 1e-4, "ftol": 1e-6})
+                t = res.x.reshape(n, n) if res.fun < hull(t0.ravel()) else t0
+            if hull(t.ravel()) >= 1e9:
+                raise ValueError(
+                    "no coordinates found in which the safety law's box embedding contracts "
+                    f"(closed-loop eigenvalues {np.round(lam, 3).tolist()})"
+                )
+            # rows scaled so that the linear estimate of the invariant box is the unit cube
+            # (the estimate's image in the states does not depend on this scaling)
+            v = np.linalg.inv(t)
+            d = np.abs(t @ jw) @ dw
+            r = -np.linalg.solve(metzler(t, v), d + SLACK * np.max(d))
+            t = t / r[:, None]
+            _COORDINATES[key] = t
+        v = np.linalg.inv(t)
+        self.metzler = metzler(t, v)
+        self.eigenvalues = lam
+        self.hull_per_dw = hull(t.ravel())
+        self.x_e = xe
+        self.V = v
+        self.T = t
+        self.Va = np.abs(v)
+        self.Ta = np.abs(t)
+        self.u_lo, self.u_hi = self.system.input_box.lo, self.system.input_box.hi
+
+    def _jac(self, xlo, xhi, wlo, whi):
+        """Interval Jacobians of the closed loop over boxes: ``((Jx_lo, Jx_hi), (Jw_lo,
+        Jw_hi))`` with shapes ``(N, n, n)`` and ``(N, n, p)``, and also the value ranges."""
+        n = xlo.shape[1]
+        var = variables(np.concatenate([xlo, wlo], 1), np.concatenate([xhi, whi], 1))
+        out = self.safety.closed_loop(var[:n], var[n:], DUAL_OPS)
+        glo = np.stack([o.glo for o in out], axis=1)
+        ghi = np.stack([o.ghi for o in out], axis=1)
+        self._last_range = (np.stack([o.lo for o in out], 1), np.stack([o.hi for o in out], 1))
+        return (glo[:, :, :n], ghi[:, :, :n]), (glo[:, :, n:], ghi[:, :, n:])
+
+    def _x_box(self, zlo, zhi):
+        c = 0.5 * (zlo + zhi)
+        r = 0.5 * (zhi - zlo)
+        xc = self.x_e + c @ self.V.T
+        xr = r @ self.Va.T
+        return xc - xr, xc + xr
+
+    def _valid(self, zlo, zhi, xlo, xhi) -> np.ndarray:
+        """Where the law's closed-loop model holds on the boxes (``z`` and their ``x``
+        hulls): ``|theta| < 1.4`` and the law's inputs inside ``U`` (so that the plant
+        applies them unclipped). The input range is the intersection of the natural
+        inclusion over the ``x`` hull and the mean-value form over the ``z`` box."""
+        th_ok = (xlo[:, 4] > -1.4) & (xhi[:, 4] < 1.4)
+        ok = th_ok.copy()
+        if th_ok.any():
+            i = np.flatnonzero(th_ok)
+            u = self.safety.law(variables(xlo[i], xhi[i]), DUAL_OPS)
+            zc, zr = 0.5 * (zlo[i] + zhi[i]), 0.5 * (zhi[i] - zlo[i])
+            xc = self.x_e + zc @ self.V.T
+            uc = self.safety.law(list(xc.T), NUMPY_OPS)
+            good = np.ones(len(i), bool)
+            for k, (uk, ck) in enumerate(zip(u, uc)):
+                gc, gr = 0.5 * (uk.glo + uk.ghi), 0.5 * (uk.ghi - uk.glo)
+                rad = np.einsum("nj,nj->n", np.abs(gc @ self.V) + gr @ self.Va, zr)
+                lo_k = np.maximum(uk.lo, ck - rad)
+                hi_k = np.minimum(uk.hi, ck + rad)
+                good &= (lo_k >= self.u_lo[k]) & (hi_k <= self.u_hi[k])
+            ok[i] = good
+        return ok
+
+    def _slopes(self, bound, zlo, zhi, a, b, tau, eb_lo=None, eb_hi=None):
+        """Verified face slopes. Returns ``(a_star, b_star, E_lo, E_hi, x_lo, x_hi, ok)``:
+        lower bounds of ``G_i`` on the lower faces swept with slopes ``a`` and upper bounds
+        on the upper faces swept with ``b``, over the enclosure ``E`` they imply (or over
+        the given ``eb`` box holding it, whose Jacobian is then reused)."""
+        e_lo = zlo + tau * np.minimum(a, 0.0)
+        e_hi = zhi + tau * np.maximum(b, 0.0)
+        j_lo, j_hi = (e_lo, e_hi) if eb_lo is None else (eb_lo, eb_hi)
+        xlo, xhi = self._x_box(j_lo, j_hi)
+        gi = list(self.system.gp_inputs)
+        wlo, whi = bound.box_bounds(xlo[:, gi], xhi[:, gi])
+        wlo, whi = np.asarray(wlo, float), np.asarray(whi, float)
+        valid = self._valid(j_lo, j_hi, xlo, xhi)
+        xlo_s = np.where(valid[:, None], xlo, self.x_e)
+        xhi_s = np.where(valid[:, None], xhi, self.x_e)
+        (jxl, jxh), (jwl, jwh) = self._jac(xlo_s, xhi_s, wlo, whi)
+        fr_lo, fr_hi = self._last_range
+        jc, jr = 0.5 * (jxl + jxh), 0.5 * (jxh - jxl)
+        # |x'| over the box: natural range intersected with the mean-value form
+        jzc, jzr = 0.5 * (j_lo + j_hi), 0.5 * (j_hi - j_lo)
+        wc0, wr0 = 0.5 * (wlo + whi), 0.5 * (whi - wlo)
+        f_c = self._field(np.where(valid[:, None], self.x_e + jzc @ self.V.T, self.x_e), wc0)
+        f_rad = (np.einsum("nij,nj->ni", np.abs(np.einsum("nik,kj->nij", jc, self.V))
+                           + np.einsum("nik,kj->nij", jr, self.Va), jzr)
+                 + np.einsum("nik,nk->ni", np.abs(0.5 * (jwl + jwh)) + 0.5 * (jwh - jwl), wr0))
+        fr_lo, fr_hi = np.maximum(fr_lo, f_c - f_rad), np.minimum(fr_hi, f_c + f_rad)
+        jgc = np.einsum("ij,njk,kl->nil", self.T, jc, self.V)
+        jgr = np.einsum("ij,njk,kl->nil", self.Ta, jr, self.Va)
+        jga = np.abs(jgc) + jgr
+        jwc, jwr = 0.5 * (jwl + jwh), 0.5 * (jwh - jwl)
+        jgwa = np.abs(np.einsum("ij,njk->nik", self.T, jwc)) + np.einsum("ij,njk->nik", self.Ta, jwr)
+        wc, wr = 0.5 * (wlo + whi), 0.5 * (whi - wlo)
+        # residual in x: the model error and the sample-and-hold error of the law
+        res = self._sampling(xlo_s, xhi_s, wlo, whi, fr_lo, fr_hi)
+        if self.residual is not None:
+            res = res + self.residual
+        res_z = res @ self.Ta.T
+        n_box, n = zlo.shape
+        ec, er = 0.5 * (e_lo + e_hi), 0.5 * (e_hi - e_lo)
+        faces = np.repeat(ec[:, None, :], 2 * n, axis=1)  # (N, 2n, n): lower faces then upper
+        rad = np.repeat(er[:, None, :], 2 * n, axis=1)
+        idx = np.arange(n)
+        faces[:, idx, idx] = zlo + 0.5 * tau * a
+        rad[:, idx, idx] = 0.5 * tau * np.abs(a)
+        faces[:, n + idx, idx] = zhi + 0.5 * tau * b
+        rad[:, n + idx, idx] = 0.5 * tau * np.abs(b)
+        xf = self.x_e + faces @ self.V.T
+        g = self._field(xf.reshape(-1, n), np.repeat(wc, 2 * n, axis=0)).reshape(n_box, 2 * n, n)
+        gz = g @ self.T.T
+        spread_l = np.einsum("nij,nij->ni", jga, rad[:, :n])
+        spread_u = np.einsum("nij,nij->ni", jga, rad[:, n:])
+        spread_w = np.einsum("nik,nk->ni", jgwa, wr)
+        g_l = gz[:, idx, idx] - spread_l - spread_w - res_z
+        g_u = gz[:, n + idx, idx] + spread_u + spread_w + res_z
+        pad = PAD * (1.0 + np.abs(g_l) + np.abs(g_u))
+        return g_l - pad, g_u + pad, e_lo, e_hi, xlo, xhi, valid
+
+    def _sampling_gain(self, xlo, xhi, wlo, whi):
+        """``dt |df/du| |dpi/dx|`` over boxes, shape ``(N, n, n)``: the sample-and-hold
+        error of the law is at most this times ``|x'|`` (``dt = sample_dt``)."""
+        dt = float(getattr(self.safety, "sample_dt", 0.0))
+        n, m = xlo.shape[1], self.system.m
+        if dt <= 0:
+            return np.zeros((len(xlo), n, n))
+        u = self.safety.law(variables(xlo, xhi), DUAL_OPS)
+        jua = np.stack([np.maximum(np.abs(ui.glo), np.abs(ui.ghi)) for ui in u], axis=1)
+        ulo = np.stack([ui.lo for ui in u], 1)
+        uhi = np.stack([ui.hi for ui in u], 1)
+        var = variables(np.concatenate([xlo, ulo, wlo], 1), np.concatenate([xhi, uhi, whi], 1))
+        f = self.system.field(var[:n], var[n:n + m], var[n + m:], DUAL_OPS)
+        dfa = np.stack([np.maximum(np.abs(fi.glo[:, n:n + m]), np.abs(fi.ghi[:, n:n + m]))
+                        for fi in f], axis=1)  # (N, n, m)
+        return dt * np.einsum("nim,nmj->nij", dfa, jua)
+
+    def _sampling(self, xlo, xhi, wlo, whi, fr_lo, fr_hi):
+        """Bound on ``|f(x, pi(x_k), w) - f(x, pi(x), w)|`` for a law sampled every
+        ``sample_dt``, shape ``(N, n)``. The held input's state ``x_k`` lies within
+        ``sample_dt max|x'|`` of ``x(t)`` on a segment inside the box (boxes are convex),
+        so by the mean-value theorem the error is at most ``M |x'|`` with
+        ``M = dt |df/du| |dpi/dx|``, and ``|x'| <= |F| + M |x'|``: the smallest such bound
+        solves ``(I - M) v = |F|`` (non-negative when ``M``'s row sums are below 1; checked,
+        else the bound is infinite)."""
+        mm = self._sampling_gain(xlo, xhi, wlo, whi)
+        if not mm.any():
+            return np.zeros_like(xlo)
+        fa = np.maximum(np.abs(fr_lo), np.abs(fr_hi))
+        eye = np.eye(xlo.shape[1])
+        try:
+            v = np.linalg.solve(eye - mm, fa[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            return np.full_like(xlo, np.inf)
+        ok = np.all(v >= fa - 1e-12, axis=1) & (np.max(np.sum(mm, axis=2), axis=1) < 1.0)
+        res = np.einsum("nij,nj->ni", mm, v)
+        return np.where(ok[:, None], res, np.inf)
+
+    def invariant_box(self, bound) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """A box ``[-r, r]`` (in the coordinates ``z``) that is forward invariant under the
+        closed loop for every ``w`` in ``bound``, lies in the safe box and avoids the
+        unsafe boxes; ``(r, x_lo, x_hi)`` or None.
+
+        Its shape is the linear estimate ``r* = (-M)^-1 |T J_w| dw`` (``M`` the Metzler
+        part of the linearisation in ``z``, ``dw`` how far the bound lets ``w`` stray from
+        the feed-forward); the largest multiple of ``r*`` among :data:`INVARIANT_SCALES`
+        that passes Nagumo's condition (every face's field points inwards) is taken."""
+        for b, cached in self._inv:
+            if b is bound:
+                return cached
+        n = self.system.n
+        gi = list(self.system.gp_inputs)
+        we = np.asarray(self.safety.wind_ff, float)
+        jw_x = np.zeros((n, len(we)))
+        _, (jwl, jwh) = self._jac(self.x_e[None], self.x_e[None], we[None], we[None])
+        jw_x = 0.5 * (jwl[0] + jwh[0])
+        minv = -np.linalg.inv(self.metzler)
+        xlo, xhi = self.x_e.copy(), self.x_e.copy()
+        r_star = None
+        for _ in range(4):
+            wlo, whi = (np.asarray(v, float)[0]
+                        for v in bound.box_bounds(xlo[gi][None], xhi[gi][None]))
+            dw = np.maximum(np.abs(wlo - we), np.abs(whi - we))
+            delta = np.abs(self.T @ jw_x) @ dw
+            if self.residual is not None:
+                delta = delta + self.Ta @ self.residual
+            r_star = minv @ (delta + SLACK * np.max(delta) + 1e-9)
+            xlo, xhi = self._x_box(-r_star[None], r_star[None])
+            xlo, xhi = xlo[0], xhi[0]
+        out = None
+        for s in INVARIANT_SCALES:
+            zhi = s * r_star
+            xlo, xhi = self._x_box(-zhi[None], zhi[None])
+            xlo, xhi = xlo[0], xhi[0]
+            if not (np.all((xlo >= self.safe.lo) & (xhi <= self.safe.hi))
+                    and not intersects_any(xlo[None], xhi[None], self.unsafe)[0]
+                    and self._valid(-zhi[None], zhi[None], xlo[None], xhi[None])[0]):
+                continue
+            if self._inward(bound, zhi):
+                out = (zhi, xlo, xhi)
+                break
+        # the bound objects are kept with their result so that an id is never reused
+        self._inv = [*self._inv[-7:], (bound, out)]
+        return out
+
+    def _inward(self, bound, r, splits: int = FACE_SPLITS) -> bool:
+        """Nagumo's condition on the box ``[-r, r]`` (coordinates ``z``): on every face the
+        field points inwards for every admissible ``w``. Each face is cut into ``splits``
+        parts along every other coordinate and bounded by the mean-value form on each part
+        (the linear part is exact on any part, the nonlinear remainder shrinks with it)."""
+        n = self.system.n
+        grid = np.stack(np.meshgrid(*[np.arange(splits)] * (n - 1), indexing="ij"), -1)
+        grid = grid.reshape(-1, n - 1)
+        width = 2 * r / splits
+        flo, fhi, comp, sign = [], [], [], []
+        for i in range(n):
+            others = [j for j in range(n) if j != i]
+            lo = np.empty((len(grid), n))
+            hi = np.empty((len(grid), n))
+            lo[:, others] = -r[others] + grid * width[others]
+            hi[:, others] = lo[:, others] + width[others]
+            for sg, face in ((1.0, -r[i]), (-1.0, r[i])):
+                lo_f, hi_f = lo.copy(), hi.copy()
+                lo_f[:, i] = hi_f[:, i] = face
+                flo.append(lo_f)
+                fhi.append(hi_f)
+                comp.append(np.full(len(grid), i))
+                sign.append(np.full(len(grid), sg))
+        flo, fhi = np.vstack(flo), np.vstack(fhi)
+        comp, sign = np.concatenate(comp), np.concatenate(sign)
+        g_lo, g_hi, valid = self._mv_component(bound, flo, fhi, comp)
+        worst = np.where(sign > 0, g_lo, -g_hi)
+        return bool(np.all(valid) and np.all(worst >= 0))
+
+    def _mv_component(self, bound, zlo, zhi, comp):
+        """Bounds of ``G_c(z, w) = (T F(x_e + V z, w))_c`` over boxes ``[zlo, zhi]`` (one
+        component ``c = comp[k]`` per box) and every ``w`` in the bound: the mean-value
+        form around the box's centre, with the law's sample-and-hold error and the model
+        residual added. Returns ``(lower, upper, valid)``."""
+        xlo, xhi = self._x_box(zlo, zhi)
+        gi = list(self.system.gp_inputs)
+        wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(xlo[:, gi], xhi[:, gi]))
+        valid = self._valid(zlo, zhi, xlo, xhi)
+        xlo_s = np.where(valid[:, None], xlo, self.x_e)
+        xhi_s = np.where(valid[:, None], xhi, self.x_e)
+        (jxl, jxh), (jwl, jwh) = self._jac(xlo_s, xhi_s, wlo, whi)
+        fr_lo, fr_hi = self._last_range
+        t_c = self.T[comp]  # (M, n)
+        ta_c = self.Ta[comp]
+        jc, jr = 0.5 * (jxl + jxh), 0.5 * (jxh - jxl)
+        jg = np.abs(np.einsum("mi,mij,jk->mk", t_c, jc, self.V)) + np.einsum(
+            "mi,mij,jk->mk", ta_c, jr, self.Va)
+        jwg = np.abs(np.einsum("mi,mik->mk", t_c, 0.5 * (jwl + jwh))) + np.einsum(
+            "mi,mik->mk", ta_c, 0.5 * (jwh - jwl))
+        zc, zr = 0.5 * (zlo + zhi), 0.5 * (zhi - zlo)
+        wc, wr = 0.5 * (wlo + whi), 0.5 * (whi - wlo)
+        xc = np.where(valid[:, None], self.x_e + zc @ self.V.T, self.x_e)
+        gc = np.einsum("mi,mi->m", t_c, self._field(xc, wc))
+        res = self._sampling(xlo_s, xhi_s, wlo, whi, fr_lo, fr_hi)
+        if self.residual is not None:
+            res = res + self.residual
+        spread = (np.einsum("mk,mk->m", jg, zr) + np.einsum("mk,mk->m", jwg, wr)
+                  + np.einsum("mi,mi->m", ta_c, res))
+        pad = PAD * (1.0 + np.abs(gc) + spread)
+        return gc - spread - pad, gc + spread + pad, valid
+
+    def _certify_law(self, bound, lo, hi, *, tau=None, k_max=None,
+                     terminal=True) -> list[ReturnCertificate]:
+        """The feedback law's certificates (``terminal``: the tube must reach the invariant
+        box and avoid the unsafe boxes), or, without ``terminal``, just its sound tube
+        over ``k_max`` sub-steps of ``tau``."""
+        n = self.system.n
+        n_box = len(lo)
+        inv = self.invariant_box(bound) if terminal else None
+        if terminal and inv is None:
+            return [_failed(n, "no forward-invariant box of the safety law fits the safe box "
+                               "under the current bound") for _ in range(n_box)]
+        r_inv = inv[0] if terminal else None
+        # periodic roll: certify the box shifted by the multiple of 2 pi nearest its centre
+        shift = np.zeros((n_box, n))
+        shift[:, 4] = 2 * np.pi * np.round(0.5 * (lo[:, 4] + hi[:, 4]) / (2 * np.pi))
+        xlo0, xhi0 = lo - shift, hi - shift
+        c = 0.5 * (xlo0 + xhi0) - self.x_e
+        r = 0.5 * (xhi0 - xlo0)
+        zc = c @ self.T.T
+        zr = r @ self.Ta.T
+        zlo, zhi = zc - zr, zc + zr
+        tau = self.tau if tau is None else float(tau)
+        k_max = int(np.ceil(self.t_max / tau)) if k_max is None else int(k_max)
+        nodes_lo, nodes_hi = [xlo0], [xhi0]
+        encs_lo, encs_hi = [], []
+        active = np.ones(n_box, bool)
+        done = np.zeros(n_box, bool)
+        reason = np.array([""] * n_box, dtype=object)
+        steps = np.zeros(n_box, int)
+        # a box already inside the invariant box needs no tube
+        if terminal:
+            inside = np.all((zlo >= -r_inv) & (zhi <= r_inv), axis=1)
+            done |= inside
+            active &= ~inside
+        zero = np.zeros_like(zlo)
+        for k in range(k_max):
+            if not active.any():
+                break
+            ia = np.flatnonzero(active)
+            zl, zh = zlo[ia], zhi[ia]
+            a0, b0, *_ = self._slopes(bound, zl, zh, zero[ia], zero[ia], 0.0)
+            spread = b0 - a0
+            a = a0 - 0.5 * np.abs(spread) - 0.1 * np.abs(a0) - 1e-6
+            b = b0 + 0.5 * np.abs(spread) + 0.1 * np.abs(b0) + 1e-6
+            # an outer box for the Jacobian, reused while the enclosure stays inside it
+            ok = np.zeros(len(ia), bool)
+            fa, fb = a.copy(), b.copy()
+            f_elo, f_ehi = zl.copy(), zh.copy()
+            f_xlo, f_xhi = self._x_box(zl, zh)
+            f_valid = np.ones(len(ia), bool)
+            for _ in range(10):
+                gl, gu, elo, ehi, xlo, xhi, valid = self._slopes(bound, zl, zh, a, b, tau)
+                good = ~ok & np.all(gl >= a, axis=1) & np.all(gu <= b, axis=1)
+                if good.any():
+                    fa[good], fb[good] = a[good], b[good]
+                    f_elo[good], f_ehi[good] = elo[good], ehi[good]
+                    f_xlo[good], f_xhi[good] = xlo[good], xhi[good]
+                    f_valid[good] = valid[good]
+                    ok |= good
+                if ok.all():
+                    break
+                grow_a = gl < a
+                grow_b = gu > b
+                a = np.where(grow_a, gl - 0.2 * np.abs(gl - a) - 1e-9, a)
+                b = np.where(grow_b, gu + 0.2 * np.abs(gu - b) + 1e-9, b)
+            # one contraction: the verified bounds as the next slopes, verified again
+            gl, gu, elo, ehi, xlo, xhi, valid = self._slopes(bound, zl, zh, fa, fb, tau)
+            gl2, gu2, elo2, ehi2, xlo2, xhi2, valid2 = self._slopes(bound, zl, zh, gl, gu, tau)
+            tight = ok & np.all(gl2 >= gl, axis=1) & np.all(gu2 <= gu, axis=1)
+            fa[tight], fb[tight] = gl[tight], gu[tight]
+            f_elo[tight], f_ehi[tight] = elo2[tight], ehi2[tight]
+            f_xlo[tight], f_xhi[tight] = xlo2[tight], xhi2[tight]
+            f_valid[tight] = valid2[tight]
+            nlo = zl + tau * fa
+            nhi = zh + tau * fb
+            bad_inv = np.any(nlo > nhi, axis=1)
+            ex_lo, ex_hi = f_xlo + shift[ia], f_xhi + shift[ia]
+            hit = intersects_any(ex_lo, ex_hi, self.unsafe) if terminal else np.zeros(len(ia), bool)
+            fail = ~ok | ~f_valid | bad_inv | hit
+            for j in np.flatnonzero(fail):
+                reason[ia[j]] = (
+                    "no enclosure verified for a return sub-step" if not ok[j] else
+                    "the return leaves the law's domain (|theta| >= 1.4 rad or an input "
+                    "leaves U)" if not f_valid[j] else
+                    "the return tube inverted" if bad_inv[j] else
+                    f"the return tube meets an unsafe box at t = {(k + 1) * tau:.2f} s"
+                )
+            active[ia[fail]] = False
+            full_lo = np.full((n_box, n), np.nan)
+            full_hi = np.full((n_box, n), np.nan)
+            full_lo[ia], full_hi[ia] = f_xlo, f_xhi
+            encs_lo.append(full_lo)
+            encs_hi.append(full_hi)
+            zlo[ia], zhi[ia] = nlo, nhi
+            xn_lo, xn_hi = self._x_box(nlo, nhi)
+            node_lo = np.full((n_box, n), np.nan)
+            node_hi = np.full((n_box, n), np.nan)
+            node_lo[ia], node_hi[ia] = xn_lo, xn_hi
+            nodes_lo.append(node_lo)
+            nodes_hi.append(node_hi)
+            steps[ia[~fail]] = k + 1
+            if terminal:
+                arrived = ~fail & np.all((nlo >= -r_inv) & (nhi <= r_inv), axis=1)
+                done[ia[arrived]] = True
+                active[ia[arrived]] = False
+        if not terminal:
+            done |= active
+            active[:] = False
+        for i in np.flatnonzero(active):
+            reason[i] = f"the return did not reach the invariant box within {self.t_max:g} s"
+        nl, nh = np.stack(nodes_lo, 1), np.stack(nodes_hi, 1)
+        el = np.stack(encs_lo, 1) if encs_lo else np.zeros((n_box, 0, n))
+        eh = np.stack(encs_hi, 1) if encs_hi else np.zeros((n_box, 0, n))
+        out = []
+        for i in range(n_box):
+            if not done[i]:
+                out.append(_failed(n, reason[i] or "not certified"))
+                continue
+            k = steps[i]
+            sh = shift[i]
+            final = Box(inv[1] + sh, inv[2] + sh) if terminal else None
+            out.append(ReturnCertificate(
+                True, "", tau * np.arange(k + 1), nl[i, : k + 1] + sh, nh[i, : k + 1] + sh,
+                el[i, :k] + sh, eh[i, :k] + sh, final,
+            ))
+        return out
+
+    # -- brakes -------------------------------------------------------------------------
+    def _certify_brake(self, bound, lo, hi) -> list[ReturnCertificate]:
+        """All boxes at once: the bound of ``g`` is queried for every box's stopping region
+        together, until each region is self-consistent (its bound lies inside the one its
+        stopping distance assumed)."""
+        n = self.system.n
+        brake = self.safety
+        gi = list(self.system.gp_inputs)
+        n_box = len(lo)
+        res = None
+        if self.residual is not None:
+            # the MuJoCo car's residual is relative to the speed (models/README.md)
+            res = (float(self.residual[3]), float(max(self.residual[0], self.residual[1])))
+        v_max = np.maximum(np.abs(lo[:, 3]), np.abs(hi[:, 3]))
+        w_lo, w_hi = (np.asarray(v, float)[:, 0] for v in bound.box_bounds(lo[:, gi], hi[:, gi]))
+        out: list = [None] * n_box
+        state: list = [None] * n_box
+        todo = np.arange(n_box)
+        for _ in range(6):
+            if not len(todo):
+                break
+            reg_lo = np.empty((len(todo), n))
+            reg_hi = np.empty((len(todo), n))
+            keep = []
+            for j, i in enumerate(todo):
+                speeds = brake.stopping(v_max[i], w_lo[i], w_hi[i], res)
+                if speeds is None:
+                    out[i] = _failed(n, f"the brake cannot be shown to stop with g in "
+                                        f"[{w_lo[i]:.3g}, {w_hi[i]:.3g}]")
+                    reg_lo[j], reg_hi[j] = lo[i], hi[i]
+                    continue
+                per = brake.h * speeds * (1.0 + (0.0 if res is None else res[1]))
+                reg_lo[j], reg_hi[j] = self._swept(lo[i], hi[i], per, w_lo[i], np.sum(per))
+                state[i] = (speeds, per, reg_lo[j], reg_hi[j])
+                keep.append(j)
+            keep = np.array(keep, int)
+            if not len(keep):
+                break
+            nlo, nhi = (np.asarray(v, float)[:, 0]
+                        for v in bound.box_bounds(reg_lo[keep][:, gi], reg_hi[keep][:, gi]))
+            nxt = []
+            for j, a, b in zip(keep, nlo, nhi):
+                i = todo[j]
+                if a >= w_lo[i] and b <= w_hi[i]:
+                    out[i] = self._brake_certificate(lo[i], hi[i], w_lo[i], *state[i])
+                else:
+                    w_lo[i], w_hi[i] = min(w_lo[i], a), max(w_hi[i], b)
+                    nxt.append(i)
+            todo = np.array(nxt, int)
+        for i in todo:
+            out[i] = _failed(n, "the brake's stopping region did not settle")
+        return out
+
+    def _brake_certificate(self, lo, hi, w_lo, speeds, per, region_lo, region_hi):
+        n = self.system.n
+        if intersects_any(region_lo[None], region_hi[None], self.unsafe)[0]:
+            return _failed(n, "the car's stopping region meets an unsafe box")
+        # boxes at the step ends: travelled so far along the frozen heading
+        k = len(per)
+        cum = np.concatenate([[0.0], np.cumsum(per[:-1])])
+        nodes = [self._swept(lo, hi, per, w_lo, c) for c in cum]
+        nodes_lo = np.array([b[0] for b in nodes])
+        nodes_hi = np.array([b[1] for b in nodes])
+        nodes_lo[0], nodes_hi[0] = lo, hi
+        vb = speeds[:k]
+        nodes_lo[1:, 3], nodes_hi[1:, 3] = -vb[1:], vb[1:]
+        enc_lo = np.repeat(region_lo[None], k - 1, 0)
+        enc_hi = np.repeat(region_hi[None], k - 1, 0)
+        return ReturnCertificate(True, "", self.safety.h * np.arange(k), nodes_lo, nodes_hi,
+                                 enc_lo, enc_hi, Box(region_lo, region_hi))
+
+    @staticmethod
+    def _swept(lo, hi, per, w_lo, dist):
+        """The box holding a brake's states after travelling at most ``dist`` (m) from
+        ``[lo, hi]`` along the frozen heading: forward in the sign of ``v``, and backward
+        only as far as the steps after the first may carry it when the band lets ``g``
+        go below 0 (the speed can then change sign, with ``|v_{k+1}| <= |w_lo| |v_k|``)."""
+        back = float(min(dist, np.sum(per[1:]))) if w_lo < 0 else 0.0
+        s_lo = -back if lo[3] >= 0 else -dist
+        s_hi = dist if hi[3] > 0 else back
+        clo, chi = _cos_sin_range(lo[2], hi[2], "cos")
+        slo, shi = _cos_sin_range(lo[2], hi[2], "sin")
+        dx_lo, dx_hi = imul(np.array(s_lo), np.array(s_hi), np.array(clo), np.array(chi))
+        dy_lo, dy_hi = imul(np.array(s_lo), np.array(s_hi), np.array(slo), np.array(shi))
+        r_lo, r_hi = lo.copy(), hi.copy()
+        r_lo[0] += float(dx_lo)
+        r_hi[0] += float(dx_hi)
+        r_lo[1] += float(dy_lo)
+        r_hi[1] += float(dy_hi)
+        v_max = max(abs(lo[3]), abs(hi[3]))
+        r_lo[3] = min(lo[3], 0.0) if w_lo >= 0 else -v_max
+        r_hi[3] = max(hi[3], 0.0) if w_lo >= 0 else v_max
+        return r_lo, r_hi
+
+    def tube(self, bound, x, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """A sound box of the states ``t`` seconds after the point ``x`` under a feedback
+        law (no invariance required), or None when the tube cannot be computed."""
+        if self.kind != "law":
+            raise TypeError("tube() is for feedback laws; a brake's step is a held input")
+        k = max(1, int(np.ceil(t / self.tau)))
+        x = np.asarray(x, float)[None]
+        c = self._certify_law(bound, x, x, tau=t / k, k_max=k, terminal=False)[0]
+        if not c.certified or len(c.t) != k + 1:
+            return None
+        return c.lo[-1], c.hi[-1]
+
+    # -- entry point --------------------------------------------------------------------
+    def certify(self, bound: DisturbanceBound, lo, hi) -> list[ReturnCertificate]:
+        """Certificates of the boxes ``[lo, hi]`` (shape ``(N, n)``)."""
+        lo = np.atleast_2d(np.asarray(lo, float))
+        hi = np.atleast_2d(np.asarray(hi, float))
+        n = self.system.n
+        if lo.shape != hi.shape or lo.shape[1] != n:
+            raise ValueError(f"boxes must have shape (N, {n}), got {lo.shape} and {hi.shape}")
+        if np.isnan(lo).any() or np.isnan(hi).any() or np.any(lo > hi):
+            raise ValueError("boxes must be ordered and free of NaN")
+        out: list[ReturnCertificate | None] = [None] * len(lo)
+        finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+        for i in np.flatnonzero(~finite):
+            out[i] = _failed(n, "the box is unbounded")
+        idx = np.flatnonzero(finite)
+        if len(idx):
+            fn = self._certify_law if self.kind == "law" else self._certify_brake
+            for i, c in zip(idx, fn(bound, lo[idx], hi[idx])):
+                out[i] = c
+        return out
+
+
+def _cos_sin_range(lo: float, hi: float, which: str) -> tuple[float, float]:
+    """Range of ``cos`` or ``sin`` over ``[lo, hi]``."""
+    from safemm.interval import _cos_range, _sin_range
+
+    fn = _cos_range if which == "cos" else _sin_range
+    a, b = fn(np.array([lo]), np.array([hi]))
+    return float(a[0]), float(b[0])
+
+
+def certify_return(system, pi_safe, bound: DisturbanceBound, box: Box, *, unsafe=(),
+                   safe: Box | None = None, residual=None, tau: float = 0.05,
+                   t_max: float = 10.0) -> ReturnCertificate:
+    """Prove that ``pi_safe`` keeps every state of ``box`` out of every unsafe box for all
+    future time (Assumption 1 from ``box``), for every unknown function inside ``bound``.
+
+    Parameters
+    ----------
+    system : System
+    pi_safe : callable
+        A safety controller of :mod:`safemm.safety`.
+    bound : DisturbanceBound
+        Current bounds of the unknown function (e.g. the GP's certified tables).
+    box : Box
+        The states to certify (e.g. a plan's final box).
+    unsafe : tuple of Box
+    safe : Box, optional
+        Safe box in which a feedback law's invariant box must lie (default: unbounded).
+    residual : array_like, optional
+        Model-error bound (see :class:`ReturnCertifier`).
+    tau, t_max : float
+        Sub-step and longest return (s).
+
+    Returns
+    -------
+    ReturnCertificate
+        Truthy when certified; its ``lo, hi, enc_lo, enc_hi, final`` hold every future
+        state. See the module docstring for the method and why it is sound.
+    """
+    if not isinstance(box, Box):
+        raise TypeError(f"box must be a Box, got {type(box).__name__}")
+    if box.dim != system.n:
+        raise ValueError(f"box has {box.dim} components, the {system.name} has {system.n}")
+    if safe is None:
+        safe = Box(np.full(system.n, -np.inf), np.full(system.n, np.inf))
+    cert = ReturnCertifier(system, pi_safe, unsafe, safe, residual=residual, tau=tau, t_max=t_max)
+    return cert.certify(bound, box.lo[None], box.hi[None])[0]

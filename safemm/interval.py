@@ -1,0 +1,206 @@
+"""Interval arithmetic with interval derivatives (forward mode), for closed-loop inclusions.
+
+A :class:`Dual` holds, for a batch of ``N`` boxes, an interval enclosing the range of a
+function over each box and an interval enclosing every partial derivative of it over the
+box. A control law written once against an ``ops`` namespace (:data:`NUMPY_OPS` for
+points, :data:`DUAL_OPS` for boxes) thus gives both its value at points and a sound
+enclosure of its Jacobian over boxes: the mean-value (centred) inclusion that keeps the
+stabilising effect of feedback (:mod:`safemm.certify`).
+
+Soundness: every operation returns an interval that contains the exact range of the
+result over the box, and a derivative interval that contains the exact derivative at
+every point of the box (chain and product rules applied to enclosures). Floating-point
+rounding is not directed; :mod:`safemm.certify` pads its slopes by a relative 1e-9.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Dual", "NUMPY_OPS", "DUAL_OPS", "imul", "variables"]
+
+
+def imul(alo, ahi, blo, bhi):
+    """Range of ``a * b`` over ``a in [alo, ahi]``, ``b in [blo, bhi]`` (elementwise)."""
+    p1, p2, p3, p4 = alo * blo, alo * bhi, ahi * blo, ahi * bhi
+    return (np.minimum(np.minimum(p1, p2), np.minimum(p3, p4)),
+            np.maximum(np.maximum(p1, p2), np.maximum(p3, p4)))
+
+
+@dataclass(frozen=True)
+class Dual:
+    """Interval value ``[lo, hi]`` (shape ``(N,)``) and interval gradient ``[glo, ghi]``
+    (shape ``(N, V)``, one column per variable)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    glo: np.ndarray
+    ghi: np.ndarray
+
+    # -- arithmetic ---------------------------------------------------------------------
+    def __add__(self, o):
+        if isinstance(o, Dual):
+            return Dual(self.lo + o.lo, self.hi + o.hi, self.glo + o.glo, self.ghi + o.ghi)
+        return Dual(self.lo + o, self.hi + o, self.glo, self.ghi)
+
+    __radd__ = __add__
+
+    def __neg__(self):
+        return Dual(-self.hi, -self.lo, -self.ghi, -self.glo)
+
+    def __sub__(self, o):
+        return self + (-o)
+
+    def __rsub__(self, o):
+        return (-self) + o
+
+    def __mul__(self, o):
+        if isinstance(o, Dual):
+            lo, hi = imul(self.lo, self.hi, o.lo, o.hi)
+            # d(ab) = a db + b da, each factor enclosed over the box
+            a1, b1 = imul(self.lo[:, None], self.hi[:, None], o.glo, o.ghi)
+            a2, b2 = imul(o.lo[:, None], o.hi[:, None], self.glo, self.ghi)
+            return Dual(lo, hi, a1 + a2, b1 + b2)
+        c = float(o)
+        if c >= 0:
+            return Dual(c * self.lo, c * self.hi, c * self.glo, c * self.ghi)
+        return Dual(c * self.hi, c * self.lo, c * self.ghi, c * self.glo)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, o):
+        if isinstance(o, Dual):
+            return self * o.reciprocal()
+        return self * (1.0 / float(o))
+
+    def reciprocal(self) -> Dual:
+        """``1 / a`` for an interval that excludes 0 (a ``ValueError`` otherwise)."""
+        if np.any((self.lo <= 0) & (self.hi >= 0)):
+            i = int(np.argmax((self.lo <= 0) & (self.hi >= 0)))
+            raise ValueError(
+                f"division by an interval holding 0: [{self.lo[i]:g}, {self.hi[i]:g}] at box {i}"
+            )
+        lo, hi = 1.0 / self.hi, 1.0 / self.lo
+        # d(1/a) = -da / a^2, with 1/a^2 in [lo^2, hi^2] (same sign throughout)
+        s_lo, s_hi = np.minimum(lo * lo, hi * hi), np.maximum(lo * lo, hi * hi)
+        glo, ghi = imul(-s_hi[:, None], -s_lo[:, None], self.glo, self.ghi)
+        return Dual(lo, hi, glo, ghi)
+
+    def _chain(self, lo, hi, dlo, dhi) -> Dual:
+        """Compose with a scalar function of range ``[lo, hi]`` and derivative range
+        ``[dlo, dhi]`` over this interval."""
+        glo, ghi = imul(dlo[:, None], dhi[:, None], self.glo, self.ghi)
+        return Dual(lo, hi, glo, ghi)
+
+
+def _abs_range(lo, hi):
+    """Range of ``|a|`` over ``[lo, hi]``."""
+    amin = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)))
+    return amin, np.maximum(np.abs(lo), np.abs(hi))
+
+
+def _has(lo, hi, phase):
+    """Whether ``phase + 2 pi k`` lies in ``[lo, hi]`` for some integer ``k``."""
+    k = np.ceil((lo - phase) / (2 * np.pi))
+    return phase + 2 * np.pi * k <= hi
+
+
+def _sin_range(lo, hi):
+    mn = np.where(_has(lo, hi, -0.5 * np.pi), -1.0, np.minimum(np.sin(lo), np.sin(hi)))
+    mx = np.where(_has(lo, hi, 0.5 * np.pi), 1.0, np.maximum(np.sin(lo), np.sin(hi)))
+    return mn, mx
+
+
+def _cos_range(lo, hi):
+    mn = np.where(_has(lo, hi, np.pi), -1.0, np.minimum(np.cos(lo), np.cos(hi)))
+    mx = np.where(_has(lo, hi, 0.0), 1.0, np.maximum(np.cos(lo), np.cos(hi)))
+    return mn, mx
+
+
+class _DualOps:
+    """Elementary functions on :class:`Dual` (tight ranges, sound derivative ranges)."""
+
+    @staticmethod
+    def sin(a: Dual) -> Dual:
+        lo, hi = _sin_range(a.lo, a.hi)
+        dlo, dhi = _cos_range(a.lo, a.hi)
+        return a._chain(lo, hi, dlo, dhi)
+
+    @staticmethod
+    def cos(a: Dual) -> Dual:
+        lo, hi = _cos_range(a.lo, a.hi)
+        slo, shi = _sin_range(a.lo, a.hi)
+        return a._chain(lo, hi, -shi, -slo)
+
+    @staticmethod
+    def tan(a: Dual) -> Dual:
+        """``tan`` on intervals inside ``(-pi/2, pi/2)`` (a ``ValueError`` otherwise)."""
+        if np.any((a.lo <= -0.5 * np.pi) | (a.hi >= 0.5 * np.pi)):
+            i = int(np.argmax((a.lo <= -0.5 * np.pi) | (a.hi >= 0.5 * np.pi)))
+            raise ValueError(f"tan over [{a.lo[i]:g}, {a.hi[i]:g}] leaves (-pi/2, pi/2)")
+        lo, hi = np.tan(a.lo), np.tan(a.hi)
+        tmin, tmax = _abs_range(lo, hi)
+        return a._chain(lo, hi, 1.0 + tmin * tmin, 1.0 + tmax * tmax)
+
+    @staticmethod
+    def tanh(a: Dual) -> Dual:
+        lo, hi = np.tanh(a.lo), np.tanh(a.hi)
+        tmin, tmax = _abs_range(lo, hi)
+        return a._chain(lo, hi, 1.0 - tmax * tmax, 1.0 - tmin * tmin)
+
+    @staticmethod
+    def ssat(a: Dual, lo_lim: float, hi_lim: float) -> Dual:
+        """Smooth saturation :func:`ssat` into ``(lo_lim, hi_lim)`` (``lo_lim < 0 < hi_lim``)."""
+        # piecewise r tanh(a / r), r = hi_lim above 0 and -lo_lim below: monotone, slope 1
+        # at 0, slope sech^2(a / r) elsewhere
+        r_lo, r_hi = -float(lo_lim), float(hi_lim)
+        lo = np.where(a.lo >= 0, r_hi * np.tanh(a.lo / r_hi), r_lo * np.tanh(a.lo / r_lo))
+        hi = np.where(a.hi >= 0, r_hi * np.tanh(a.hi / r_hi), r_lo * np.tanh(a.hi / r_lo))
+
+        def slope(v):
+            r = np.where(v >= 0, r_hi, r_lo)
+            t = np.tanh(v / r)
+            return 1.0 - t * t
+
+        s_lo, s_hi = slope(a.lo), slope(a.hi)
+        dlo = np.minimum(s_lo, s_hi)
+        dhi = np.where((a.lo <= 0) & (a.hi >= 0), 1.0, np.maximum(s_lo, s_hi))
+        return a._chain(lo, hi, dlo, dhi)
+
+
+class _NumpyOps:
+    """The same functions on points (numpy arrays)."""
+
+    sin = staticmethod(np.sin)
+    cos = staticmethod(np.cos)
+    tan = staticmethod(np.tan)
+    tanh = staticmethod(np.tanh)
+
+    @staticmethod
+    def ssat(a, lo_lim: float, hi_lim: float):
+        """Smooth saturation: ``hi_lim tanh(a / hi_lim)`` for ``a >= 0``, else
+        ``-lo_lim tanh(a / -lo_lim)``; values in ``(lo_lim, hi_lim)``, slope 1 at 0."""
+        a = np.asarray(a, float)
+        return np.where(a >= 0, hi_lim * np.tanh(a / hi_lim), -lo_lim * np.tanh(a / -lo_lim))
+
+
+NUMPY_OPS = _NumpyOps()
+"""Elementary functions for point evaluation."""
+DUAL_OPS = _DualOps()
+"""Elementary functions for box evaluation (:class:`Dual`)."""
+
+
+def variables(lo: np.ndarray, hi: np.ndarray) -> list[Dual]:
+    """One :class:`Dual` per column of the boxes ``[lo, hi]`` (shape ``(N, V)``), each
+    with the unit gradient of its own variable."""
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    n_box, n_var = lo.shape
+    out = []
+    for j in range(n_var):
+        g = np.zeros((n_box, n_var))
+        g[:, j] = 1.0
+        out.append(Dual(lo[:, j], hi[:, j], g, g))
+    return out

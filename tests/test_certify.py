@@ -1,0 +1,232 @@
+"""Certified return sets (:mod:`safemm.certify`) and their interval arithmetic
+(:mod:`safemm.interval`), against independent oracles: sampled values and finite
+differences for the inclusions, Monte Carlo closed-loop trajectories (fine time grid,
+disturbances inside the band, bang-bang included) for the certificates."""
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from safemm import Box
+from safemm.certify import ReturnCertifier, certify_return
+from safemm.interval import DUAL_OPS, NUMPY_OPS, variables
+from safemm.loop import _bound_for, build_episode
+from safemm.reach import IntervalBound, intersects_any
+from safemm.safety import QuadReturn, make_safety
+from safemm.scenario import load_scenario
+
+
+def _expr(x, ops):
+    """A composition of every elementary operation of :mod:`safemm.interval`."""
+    a, b, c = x
+    return [
+        ops.sin(a) * ops.cos(b) + ops.tanh(c * 2.0) - a * b,
+        ops.ssat(a * 3.0 + c, -1.5, 2.5) / (ops.cos(b * 0.5) + 1.5),
+        ops.tan(b * 0.4) * (c - a) * (-0.7),
+    ]
+
+
+def test_dual_encloses_values_and_derivatives():
+    rng = np.random.default_rng(0)
+    lo = rng.uniform(-2, 1.5, size=(300, 3))
+    hi = lo + rng.uniform(0, 1.5, size=(300, 3))
+    out = _expr(variables(lo, hi), DUAL_OPS)
+    s = rng.uniform(size=(300, 40, 3))
+    pts = lo[:, None] + s * (hi - lo)[:, None]
+    vals = np.stack(_expr(list(np.moveaxis(pts, -1, 0)), NUMPY_OPS), -1)  # (300, 40, 3)
+    eps = 1e-6
+    worst_v = worst_g = 0.0
+    for k, o in enumerate(out):
+        worst_v = max(worst_v, float(np.max(o.lo[:, None] - vals[..., k])),
+                      float(np.max(vals[..., k] - o.hi[:, None])))
+        for j in range(3):
+            d = np.zeros(3)
+            d[j] = eps
+            fp = _expr(list(np.moveaxis(pts + d, -1, 0)), NUMPY_OPS)[k]
+            fm = _expr(list(np.moveaxis(pts - d, -1, 0)), NUMPY_OPS)[k]
+            fd = (fp - fm) / (2 * eps)
+            worst_g = max(worst_g, float(np.max(o.glo[:, None, j] - fd)),
+                          float(np.max(fd - o.ghi[:, None, j])))
+    assert worst_v <= 1e-12
+    assert worst_g <= 1e-5  # finite-difference error only
+
+
+def test_dual_refuses_a_divisor_holding_zero():
+    x = variables(np.array([[-1.0]]), np.array([[1.0]]))[0]
+    with pytest.raises(ValueError, match="holding 0"):
+        x.reciprocal()
+    with pytest.raises(ValueError, match="leaves"):
+        DUAL_OPS.tan(x * 2.0)
+
+
+# -- the car's brake -------------------------------------------------------------------------
+
+def _band_truth(gp, rng, bang):
+    """A truth inside the GP's pointwise band: mean + beta sd times a random smooth (or
+    bang-bang) field in [-1, 1]."""
+    a, b, ph = rng.normal(0, 2, size=3)
+
+    def truth(z):
+        z = np.atleast_2d(z)
+        m, sd = gp.predict(z)
+        s = np.sin(a * z[:, :1] + b * z[:, 1:2] + ph)
+        if bang:
+            s = np.sign(s)
+        return m + gp.beta * sd * 0.999 * s
+
+    return truth
+
+
+@pytest.mark.parametrize("name", ["car_paper", "car"])
+def test_brake_certificates_hold_for_monte_carlo_trajectories(name):
+    """200 states of each certified box, the step-held brake on eq. (13)-(15) with a
+    truth inside the band: every state lies in the certificate's box at every step end,
+    and in its stopping region all the time; no unsafe box is met."""
+    scn = load_scenario(name)
+    ep = build_episode(scn)
+    bound = _bound_for(ep)
+    system, brake = ep.system, ep.controller.safety
+    cert = ReturnCertifier(system, brake, scn.unsafe, scn.safe)
+    v = 30.0 if name == "car_paper" else 3.0
+    centres = [(-1.0, 0.0, 0.0, v / 3), (0.0, 0.5, 0.3, v), (2.0, 0.0, -0.2, 0.8 * v),
+               (-1.5, 3.0, 1.0, -v / 2)]
+    half = np.array([0.1, 0.1, 0.05, 0.1 * v])
+    lo = np.array(centres) - half
+    hi = np.array(centres) + half
+    certs = cert.certify(bound, lo, hi)
+    assert sum(c.certified for c in certs) >= 3, [c.reason for c in certs]
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for c, blo, bhi in zip(certs, lo, hi):
+        if not c.certified:
+            continue
+        for trial in range(200):
+            truth = _band_truth(ep.gp, rng, bang=trial % 2 == 1)
+            x = rng.uniform(blo, bhi)
+            for k in range(1, min(len(c.t), 12)):
+                u = brake(x)
+                sol = solve_ivp(lambda t, y: system.f(y, u, truth(y[:2])[0]), (0, scn.h), x,
+                                method="DOP853", rtol=1e-10, atol=1e-12, dense_output=True)
+                path = sol.sol(np.linspace(0, scn.h, 11)).T
+                worst = max(worst, float(np.max(c.final.lo - path)), float(np.max(path - c.final.hi)))
+                assert not np.any(intersects_any(path, path, scn.unsafe))
+                x = sol.y[:, -1]
+                worst = max(worst, float(np.max(c.lo[k] - x)), float(np.max(x - c.hi[k])))
+    assert worst <= 1e-9, worst
+
+
+def test_brake_near_an_obstacle_is_not_certified():
+    scn = load_scenario("car_paper")
+    ep = build_episode(scn)
+    c = certify_return(ep.system, ep.controller.safety, _bound_for(ep),
+                       Box([2.6, -0.2, -0.05, 25.0], [2.8, 0.2, 0.05, 30.0]), unsafe=scn.unsafe)
+    assert not c and "unsafe" in c.reason
+
+
+# -- the quadrotor's station keeping ----------------------------------------------------------
+
+def _quad_certifier(dw):
+    scn = load_scenario("quad_paper")
+    system = scn.system_obj()
+    wff = (0.95, 5.26)
+    policy = make_safety(system, scn.h, scn.input_box, scn.safe, wind_ff=wff, target=(-3.0, -1.0))
+    bound = IntervalBound(np.array(wff) - dw, np.array(wff) + dw)
+    return scn, system, policy, ReturnCertifier(system, policy, scn.unsafe, scn.safe), bound
+
+
+def test_quad_invariant_box_holds_for_sampled_law_and_bang_bang_wind():
+    """Where the certificate claims an invariant box (a narrow band), 200 states of it
+    under the law sampled every millisecond and a bang-bang wind inside the band stay in
+    it for 10 s (RK4 at 0.25 ms between samples)."""
+    scn, system, policy, cert, bound = _quad_certifier(0.01)
+    inv = cert.invariant_box(bound)
+    assert inv is not None
+    r, xlo, xhi = inv
+    rng = np.random.default_rng(2)
+    # states of the box [-r, r] in the certificate's coordinates z = T (x - x_e)
+    z = rng.uniform(-r, r, size=(200, 6))
+    z[:12] = np.sign(rng.normal(size=(12, 6))) * r  # corners
+    x = cert.x_e + z @ cert.V.T
+    w_lo, w_hi = bound.lo, bound.hi
+    switch = rng.uniform(0.05, 0.5, size=(200, 2))
+    sign = rng.choice([-1.0, 1.0], size=(200, 2))
+    dt, sub = policy.sample_dt, 4
+    worst = 0.0
+    for k in range(int(10.0 / dt)):
+        u = np.stack(policy.law(list(x.T), NUMPY_OPS), -1)  # inside U here (certified)
+        t = k * dt
+        flip = np.floor(t / switch) % 2 == 1
+        w = np.where((sign > 0) ^ flip, w_hi, w_lo)
+        for _ in range(sub):
+            h = dt / sub
+            k1 = system.f(x, u, w)
+            k2 = system.f(x + 0.5 * h * k1, u, w)
+            k3 = system.f(x + 0.5 * h * k2, u, w)
+            k4 = system.f(x + h * k3, u, w)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if k % 10 == 0:
+            z = (x - cert.x_e) @ cert.T.T
+            worst = max(worst, float(np.max(np.abs(z) / r)) - 1.0)
+            assert np.all((x >= xlo - 1e-12) & (x <= xhi + 1e-12))
+    assert worst <= 1e-9, worst
+
+
+def test_quad_certificate_is_refused_with_the_papers_band():
+    """Measured limit (README): with a band of 0.3 m/s^2 no invariant box of the station
+    keeping fits, and certificates say so instead of passing."""
+    scn, system, policy, cert, bound = _quad_certifier(0.3)
+    assert cert.invariant_box(bound) is None
+    c = cert.certify(bound, policy.equilibrium[None] - 0.01, policy.equilibrium[None] + 0.01)[0]
+    assert not c and "invariant" in c.reason
+
+
+def test_certify_return_rejects_bad_input():
+    scn = load_scenario("car_paper")
+    ep = build_episode(scn)
+    with pytest.raises(ValueError, match="components"):
+        certify_return(ep.system, ep.controller.safety, _bound_for(ep), Box([0.0], [1.0]))
+    with pytest.raises(TypeError, match="cannot certify"):
+        certify_return(ep.system, lambda x: np.zeros(2), _bound_for(ep),
+                       Box(np.zeros(4), np.ones(4)))
+    cert = ReturnCertifier(ep.system, ep.controller.safety, scn.unsafe, scn.safe)
+    with pytest.raises(ValueError, match="ordered"):
+        cert.certify(_bound_for(ep), np.ones((1, 4)), np.zeros((1, 4)))
+
+
+def test_certificate_box_at_times():
+    scn = load_scenario("car_paper")
+    ep = build_episode(scn)
+    c = certify_return(ep.system, ep.controller.safety, _bound_for(ep),
+                       Box([-1.2, -0.1, -0.05, 9.0], [-1.0, 0.1, 0.05, 10.0]), unsafe=scn.unsafe)
+    assert c
+    lo, hi = c.box_at(0.0)
+    np.testing.assert_array_equal(lo, c.lo[0])
+    lo, hi = c.box_at(1e6)
+    np.testing.assert_array_equal(lo, c.final.lo)
+    with pytest.raises(ValueError, match="non-negative"):
+        c.box_at(-1.0)
+
+
+def test_a_terminal_box_that_cannot_be_certified_is_refused(tmp_path):
+    import dataclasses
+    import subprocess
+    import sys
+
+    from safemm.scenario import scenario_to_toml
+
+    scn = load_scenario("car_paper")
+    # a terminal box whose fast states cannot brake before the obstacle at X = 0.5
+    bad = dataclasses.replace(scn, terminal=Box([-0.5, -1.0, -0.1, 40.0], [0.0, 1.0, 0.1, 50.0]))
+    with pytest.raises(ValueError, match="cannot be certified"):
+        build_episode(bad)
+    path = tmp_path / "bad_terminal.toml"
+    path.write_text(scenario_to_toml(bad))
+    proc = subprocess.run([sys.executable, "-m", "safemm.cli", "run", "--scenario", str(path), "--no-mcap", "--no-rrd",
+                           "--steps", "1"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert "cannot be certified" in lines[-1] and "Traceback" not in proc.stderr
+
+
+def test_quad_return_is_a_certifiable_law():
+    assert isinstance(_quad_certifier(0.01)[2], QuadReturn)
