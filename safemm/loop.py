@@ -202,6 +202,11 @@ def make_scenario_plant(scn, system):
     """The plant of a scenario (its kind, truth, scene and physics step)."""
     from safemm.plants import make_plant
 
+    if scn.truth == "data":
+        from safemm.campaign.truthdata import plant_with_truth, truth_from_data
+
+        truth = truth_from_data(scn.truth_data, q=len(system.gp_inputs), p=system.p)
+        return plant_with_truth(scn, system, truth)
     kw = {"system": system} if scn.plant == "ode" else {}
     if scn.plant == "ode" and system.name == "quadrotor":
         kw["policy_dt"] = ODE_POLICY_DT

@@ -66,7 +66,7 @@ __all__ = [
 
 PLANTS = ("mujoco", "ode")
 """Plant kinds: the MuJoCo model or the paper's equations integrated by an ODE solver."""
-TRUTHS = ("reference_ice", "reference_wind", "random_wind", "scene")
+TRUTHS = ("reference_ice", "reference_wind", "random_wind", "scene", "data")
 """Ground truths of the unknown function ``w = g(x)``."""
 GP_BOUNDS = ("certified", "reference")
 """How the GP band is bounded over a box: sound tables, or the paper's grid sampling."""
@@ -82,6 +82,7 @@ _TRUTH_USE = {
     "reference_wind": {("quadrotor", "ode"), ("quadrotor", "mujoco")},
     "random_wind": {("quadrotor", "ode"), ("quadrotor", "mujoco")},
     "scene": {("car", "mujoco")},
+    "data": {("car", "ode"), ("car", "mujoco"), ("quadrotor", "ode"), ("quadrotor", "mujoco")},
 }
 _PARAMS = {"car": CarParams, "quadrotor": QuadParams}
 # The plane drawn by plots: (X, Y) for the car, (y, z) for the quadrotor.
@@ -461,6 +462,10 @@ class Scenario:
     or ``"scene"`` (the MJCF scene embodies it)."""
     truth_seed: int | None = None
     """Seed of the ``"random_wind"`` family (1); only for that truth."""
+    truth_data: dict | None = None
+    """The ground truth as data (``truth = "data"``): a grid, anchor points or a GP-prior
+    draw (:mod:`safemm.campaign.truthdata`); on the MuJoCo car it is painted into the
+    road's friction patches."""
     scene: str | None = None
     """MJCF scene file of a MuJoCo plant, relative to ``models/`` or absolute; None: the
     plant's default."""
@@ -744,6 +749,19 @@ def validate(s: Scenario) -> None:
             else f"truth_seed = {s.truth_seed} is only used by truth = 'random_wind', "
             f"not {s.truth!r}"
         )
+    if (s.truth == "data") != (s.truth_data is not None):
+        raise ScenarioError(
+            "truth = 'data' needs a [truth_data] table" if s.truth == "data"
+            else f"[truth_data] is only used by truth = 'data', not {s.truth!r}"
+        )
+    if s.truth_data is not None:
+        from safemm.campaign.truthdata import TruthDataError, truth_from_data
+
+        sys_obj = s.system_obj()
+        try:
+            truth_from_data(s.truth_data, q=len(sys_obj.gp_inputs), p=sys_obj.p)
+        except TruthDataError as exc:
+            raise ScenarioError(str(exc)) from exc
     if s.plant != "mujoco":
         for key in ("scene", "physics_dt"):
             if getattr(s, key) is not None:
@@ -771,7 +789,7 @@ _TOP_REQUIRED = (
 )  # fmt: skip
 _TOP_OPTIONAL = (
     "description", "units", "system_params", "truth_seed", "scene", "physics_dt",
-    "seed", "input_box", "unsafe", "planner", "terminal", "safety",
+    "seed", "input_box", "unsafe", "planner", "terminal", "safety", "truth_data",
 )  # fmt: skip
 _GP_REQUIRED = ("sigma_f", "length_scale", "sigma_n", "domain_lo", "domain_hi")
 _GP_OPTIONAL = ("beta", "bound", "cells")

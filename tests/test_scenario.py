@@ -393,7 +393,7 @@ CASES = [
     ("car_paper", [('integrator = "certified"', "residual = [0.0, -0.1, 0.0, 0.0]")], ["planner.residual must be non-negative", "[1]"]),
     # plant, truth, scene
     ("car_paper", [('truth = "reference_ice"', 'truth = "reference_wind"')], ["truth = 'reference_wind' does not serve the car", "reference_ice"]),
-    ("car", [('truth = "scene"', 'truth = "reference_ice"')], ["does not serve the car on the 'mujoco' plant", "['scene']"]),
+    ("car", [('truth = "scene"', 'truth = "reference_ice"')], ["does not serve the car on the 'mujoco' plant", "['data', 'scene']"]),
     ("quad_paper", [('truth = "reference_wind"', 'truth = "random_wind"')], ["needs truth_seed"]),
     ("car_paper", [("seed = 0", "seed = 0\ntruth_seed = 4")], ["truth_seed = 4 is only used by truth = 'random_wind'"]),
     ("car_paper", [("seed = 0", 'seed = 0\nscene = "scene_icy_road.xml"')], ["scene = 'scene_icy_road.xml' is only used by the 'mujoco' plant"]),

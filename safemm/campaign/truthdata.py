@@ -195,7 +195,10 @@ def plant_with_truth(scn, system, truth):
     from safemm.plants import make_plant
 
     if scn.plant == "ode":
-        return make_plant("ode", system.name, h=scn.h, truth=truth, system=system)
+        from safemm.loop import ODE_POLICY_DT
+
+        kw = {"policy_dt": ODE_POLICY_DT} if system.name == "quadrotor" else {}
+        return make_plant("ode", system.name, h=scn.h, truth=truth, system=system, **kw)
     if system.name == "quadrotor":
         return make_plant("mujoco", "quadrotor", h=scn.h, truth=truth, scene=scn.scene,
                           physics_dt=scn.physics_dt)
