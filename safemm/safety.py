@@ -115,9 +115,12 @@ class QuadReturn:
     feed-forward: upper bidiagonal with positive couplings, so its box embedding is
     exact and contracts (Metzler and Hurwitz), which is what the certificate needs.
     The roll input is the linear law
-    ``u2 = (-(p1+p2) g omega - p1 p2 g phi - p3^2 e3 + (p3+p4) e4) / g``, clipped to ``U``
-    (the certificate only admits boxes on which it is not clipped, where the closed loop
-    is then exactly the unclipped one); the vertical acceleration a smooth saturation
+    ``u2 = (-(p1+p2) g omega - p1 p2 g phi - p3^2 e3 + (p3+p4) e4) / g``, written as
+    ``a_phi (phi - phi_c) + a_omega omega`` with the lateral terms' tilt command
+    ``phi_c = max_tilt tanh(...)`` bounded (linear near the hover point, so far from it
+    the vehicle never tilts over), and clipped to ``U`` (the certificate only admits boxes
+    on which it is not clipped, where the closed loop is then exactly the unclipped one);
+    the vertical acceleration a smooth saturation
     (``ssat``: ``r tanh(a / r)``, slope 1 at 0) ``a_z = ssat(-p6 e6 - p5 vz)`` into
     ``(-(F0 - m_dn), a_up)`` and the thrust ``u1 = (F0 + a_z) / cos(theta)``, so that
     ``vz' = a_z + g2 - w2_ff`` exactly while ``|theta| < pi/2`` (eq. (23)) and ``u1 > 0``.
@@ -140,6 +143,8 @@ class QuadReturn:
     """``p1..p4`` of the lateral and ``p5, p6`` of the vertical error dynamics (1/s)."""
     y_span: float = 2.0
     """``Y``: horizontal error beyond which the position term saturates (m)."""
+    max_tilt: float = 0.5
+    """Bound on the tilt the lateral terms may command (rad)."""
     z_span: float = 2.0
     """``Z``: vertical error beyond which the position term saturates (m)."""
     m_dn: float = 1.5
@@ -163,7 +168,7 @@ class QuadReturn:
             )
         if len(self.poles) != 6 or not all(np.isfinite(p) and p > 0 for p in self.poles):
             raise ValueError(f"QuadReturn.poles must be six positive numbers, got {self.poles!r}")
-        for name in ("y_span", "z_span", "m_dn", "a_up", "sample_dt"):
+        for name in ("y_span", "z_span", "max_tilt", "m_dn", "a_up", "sample_dt"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"QuadReturn.{name} must be positive and finite, got {v!r}")
@@ -211,15 +216,28 @@ class QuadReturn:
         p1, p2, p3, p4 = self.poles[:4]
         a_z, f0 = self._vertical(z, vz, ops)
         u1 = (a_z + f0) / ops.cos(th)
-        g = self._gain()
         phi = th - self.trim
         ey = self.y_span * ops.tanh((y - self.target[0]) * (1.0 / self.y_span))
-        e2 = vy + ey * p1
-        e3 = phi * (-g) + vy * p1 + e2 * p2
-        e4 = om * (-g) + phi * (-(p1 + p2) * g) + vy * (p1 * p2) + e3 * p3
-        raw = (om * (-(p1 + p2) * g) + phi * (-p1 * p2 * g) + e3 * (-p3 * p3)
-               + e4 * (p3 + p4)) * (1.0 / g)
+        # the linear law, a_phi phi + a_om omega + (lateral terms), rewritten as
+        # a_phi (phi - phi_c) + a_om omega with the tilt command phi_c bounded by max_tilt
+        a_phi, a_om, a_y, a_v = self._roll_gains()
+        lateral = ey * a_y + vy * a_v
+        phi_c = self.max_tilt * ops.tanh(lateral * (-1.0 / (a_phi * self.max_tilt)))
+        raw = (phi - phi_c) * a_phi + om * a_om
         return u1, raw
+
+    def _roll_gains(self):
+        """Coefficients of ``phi``, ``omega``, ``ey``, ``vy`` in the linear roll law."""
+        p1, p2, p3, p4 = self.poles[:4]
+        g = self._gain()
+        # e3 = -g phi + (p1 + p2) vy + p1 p2 ey
+        # e4 = -g omega - (p1 + p2) g phi + p1 p2 vy + p3 e3
+        # u2 = (-(p1+p2) g omega - p1 p2 g phi - p3^2 e3 + (p3+p4) e4) / g
+        e3 = np.array([-g, 0.0, p1 + p2, p1 * p2])  # (phi, omega, vy, ey)
+        e4 = np.array([-(p1 + p2) * g, -g, p1 * p2, 0.0]) + p3 * e3
+        u2 = (np.array([-p1 * p2 * g, -(p1 + p2) * g, 0.0, 0.0]) - p3 * p3 * e3
+              + (p3 + p4) * e4) / g
+        return float(u2[0]), float(u2[1]), float(u2[3]), float(u2[2])
 
     def closed_loop(self, x, w, ops):
         """``x' = f(x, pi(x), w)`` of eq. (23) under this law, in simplified form: the
