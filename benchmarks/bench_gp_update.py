@@ -11,7 +11,7 @@ current learner borders its Cholesky factor and updates the posterior on its env
 nodes (``O(N^2 + N G)``), and at its ``max_obs`` cap also drops the most redundant
 observation. Both are measured in the same run, on the quadrotor (1-D input ``z``, two
 outputs) and the car (2-D input ``(X, Y)``, one output), with the case studies'
-hyper-parameters, at N = 100, 1,000 and 2,000 observations:
+hyper-parameters, at N = 100, 500 (the default cap), 1,000 and 2,000 observations:
 
 * ``update``: median time of ``update`` with one new observation at N (every one kept:
   ``novelty=None``, ``max_obs=None``);
@@ -113,7 +113,7 @@ def update_table(repeats, rng, truth, v1):
           "| v1 / now (update + rebuild) |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for system in ("quad", "car"):
-        for n in (100, 1000, 2000):
+        for n in (100, 500, 1000, 2000):
             k = repeats if n < 2000 else max(3, repeats // 2)
             params, dom, z, w = data(system, n + 3 * k + 1, rng, truth[system])
             cells = TABLE_CELLS[system]

@@ -68,8 +68,10 @@ _DEFAULT_CELLS = {1: 400, 2: 40}
 (chosen by measurement: see ``benchmarks/bench_gp_bounds.py``; they divide the loop's
 default table cells, 2000 and 120, so :meth:`GPLearner.cell_bounds` serves those tables)."""
 
-_DEFAULT_MAX_OBS = 1000
-"""Default cap on the kept observations (see ``benchmarks/bench_gp_update.py``)."""
+_DEFAULT_MAX_OBS = 500
+"""Default cap on the kept observations, chosen by measurement
+(``benchmarks/bench_gp_update.py``): an update at the cap (add, drop, table rebuild)
+costs about 1.4 ms in 1-D and 3 ms in 2-D; at 1,000 the drop doubles that."""
 
 _DEFAULT_SNAPSHOT = {1: 200, 2: 60}
 """Grid points per axis of :meth:`GPLearner.snapshot` by input dimension."""
@@ -83,9 +85,14 @@ _NUM_SLACK = 1e-9
 margin: absorbs rounding in the tabulated posterior (the posterior sd near a data point is
 the square root of a small difference) and in the interpolation weights."""
 
+_ALPHA_REFRESH = 32
+"""``alpha`` is updated by the block-inverse formulas and recomputed from the factor
+after this many updates that changed the data (O(N^2) once per that many)."""
+
 _END_TOL = 1e-11
 """Cells within which a grid node counts as a box end in a certified query (absorbs
-rounding in the box corners' grid coordinates)."""
+rounding in the box corners' grid coordinates): the end's interpolated value differs from
+that node's by at most ``2 _END_TOL fallback_``, far inside the rounding slack."""
 
 _CHUNK = 1 << 22
 """Largest kernel matrix (elements) formed at once when evaluating the posterior."""
@@ -268,6 +275,115 @@ def _remove_row(L, n, j, V, C):  # pragma: no cover - compiled
     return e, ec
 
 
+@njit(cache=True, inline="always")
+def _range(tab, lev, pos0, pos1, a0, a1, b0, b1, o, lg, pow2m1, is_min):  # pragma: no cover
+    """Min (max) of table ``tab`` over the node block ``[a0, a1] x [b0, b1]``."""
+    kx = lg[a1 - a0]
+    ky = lg[b1 - b0]
+    base = kx * lev[0] + ky * lev[1]
+    x1 = a1 - pow2m1[kx]
+    y1 = b1 - pow2m1[ky]
+    v0 = tab[base + a0 * pos0 + b0 * pos1, o]
+    v1 = tab[base + x1 * pos0 + b0 * pos1, o]
+    v2 = tab[base + a0 * pos0 + y1 * pos1, o]
+    v3 = tab[base + x1 * pos0 + y1 * pos1, o]
+    if is_min:
+        return min(min(v0, v1), min(v2, v3))
+    return max(max(v0, v1), max(v2, v3))
+
+
+@njit(cache=True)
+def _query(tmin, tmax, lev, pos, lg, pow2m1, cells, dlo, dhi, inv_h, lo, hi, margin,
+           fallback, end_tol, wl, wh):  # pragma: no cover - compiled
+    """Certified box bounds (steps 5 and 6 of :class:`GPLearner`), one box at a time.
+
+    1-D inputs come as 2-D with a dummy second axis of one cell (``cells[1] = 0``: a
+    single node). Node values are level 0 of the tables. Per box: the interpolant at the
+    four corners, on the two pairs of edges (weighted sums of node-row minima) and the
+    block of nodes strictly inside.
+    """
+    nb, p = wl.shape
+    q = lo.shape[1]
+    t = np.empty((2, 2))  # [end, axis]
+    ii = np.zeros((2, 2), np.int64)
+    ff = np.zeros((2, 2))
+    nin = np.zeros((2, 2), np.int64)  # [axis, lo/hi] nodes strictly inside
+    for b in range(nb):
+        out = False
+        for a in range(2):
+            if a < q:
+                out = out or lo[b, a] < dlo[a] or hi[b, a] > dhi[a]
+                t[0, a] = min(max((lo[b, a] - dlo[a]) * inv_h[a], 0.0), cells[a])
+                t[1, a] = min(max((hi[b, a] - dlo[a]) * inv_h[a], 0.0), cells[a])
+            else:
+                t[0, a] = 0.0
+                t[1, a] = 0.0
+            for e in range(2):
+                i = min(int(math.floor(t[e, a])), max(cells[a] - 1, 0))
+                ii[e, a] = i
+                ff[e, a] = t[e, a] - i if cells[a] > 0 else 0.0
+            nin[a, 0] = min(int(math.floor(t[0, a] + end_tol)) + 1, cells[a])
+            nin[a, 1] = int(math.ceil(t[1, a] - end_tol)) - 1
+        inner_x = nin[0, 0] <= nin[0, 1]
+        inner_y = nin[1, 0] <= nin[1, 1]
+        for o in range(p):
+            mn = np.inf
+            mx = -np.inf
+            for is_min in (True, False):
+                tab = tmin if is_min else tmax
+                best = np.inf if is_min else -np.inf
+                # corners: bilinear interpolation of the four nodes around each
+                for ex in range(2):
+                    for ey in range(2 if cells[1] else 1):
+                        v = 0.0
+                        for cx in range(2):
+                            wx = ff[ex, 0] if cx else 1.0 - ff[ex, 0]
+                            for cy in range(2):
+                                if cells[1] == 0 and cy == 1:
+                                    continue
+                                wy = (ff[ey, 1] if cy else 1.0 - ff[ey, 1]) if cells[1] else 1.0
+                                v += wx * wy * tab[(ii[ex, 0] + cx) * pos[0]
+                                                   + (ii[ey, 1] + cy) * pos[1], o]
+                        best = min(best, v) if is_min else max(best, v)
+                # x held at an end, y over the inside nodes
+                if inner_y:
+                    for ex in range(2):
+                        v = 0.0
+                        for cx in range(2):
+                            wx = ff[ex, 0] if cx else 1.0 - ff[ex, 0]
+                            a0 = ii[ex, 0] + cx
+                            v += wx * _range(tab, lev, pos[0], pos[1], a0, a0, nin[1, 0],
+                                             nin[1, 1], o, lg, pow2m1, is_min)
+                        best = min(best, v) if is_min else max(best, v)
+                # y held at an end, x over the inside nodes
+                if inner_x:
+                    for ey in range(2 if cells[1] else 1):
+                        v = 0.0
+                        for cy in range(2):
+                            if cells[1] == 0 and cy == 1:
+                                continue
+                            wy = (ff[ey, 1] if cy else 1.0 - ff[ey, 1]) if cells[1] else 1.0
+                            b0 = ii[ey, 1] + cy
+                            v += wy * _range(tab, lev, pos[0], pos[1], nin[0, 0], nin[0, 1],
+                                             b0, b0, o, lg, pow2m1, is_min)
+                        best = min(best, v) if is_min else max(best, v)
+                if inner_x and inner_y:
+                    v = _range(tab, lev, pos[0], pos[1], nin[0, 0], nin[0, 1], nin[1, 0],
+                               nin[1, 1], o, lg, pow2m1, is_min)
+                    best = min(best, v) if is_min else max(best, v)
+                if is_min:
+                    mn = best
+                else:
+                    mx = best
+            mn -= margin[o]
+            mx += margin[o]
+            if out:
+                mn = min(mn, -fallback[o])
+                mx = max(mx, fallback[o])
+            wl[b, o] = mn
+            wh[b, o] = mx
+
+
 class GPLearner:
     """GP regression of ``w = g(z)`` with certified and reference box bounds.
 
@@ -308,7 +424,7 @@ class GPLearner:
         (``sigma_n`` stays fixed) with scikit-learn at every :meth:`fit` / :meth:`update`
         and rebuild the factor from scratch (``O(N^3)``: not for real-time loops); the
         values used are in ``sigma_f_`` and ``length_scale_``.
-    max_obs : int or None, default 1000
+    max_obs : int or None, default 500
         Most observations kept (the data rule below); None keeps every one. :meth:`fit`
         refuses more.
     novelty : float or None, default 1.0
@@ -748,7 +864,7 @@ class GPLearner:
         """The data rule for one observation; returns whether the data changed."""
         self.n_seen_ += 1
         n = self._n
-        sf, sn2, p = self.sigma_f_, self._sn**2, self._p
+        sf, sn2 = self.sigma_f_, self._sn**2
         kz = _rbf(self._Zb[:n], z[None], sf, self.length_scale_)[:, 0]
         b = np.empty(n)
         _forward(self._L, n, kz, b)
@@ -768,27 +884,23 @@ class GPLearner:
             limit = None if self._max_obs is None else self._max_obs + 1
             grow = max(n + 1, n + n // 2)
             self._alloc(grow if limit is None else min(limit, grow))
-        # border the factor; one backward pass gives the new alpha and L'^-T e_n, whose
-        # head is -a / ell with a = (K + sn^2 I)^-1 k(Z, z)
+        a = np.empty(n)
+        _backward(self._L, n, b, a)  # a = (K + sn^2 I)^-1 k(Z, z)
+        d_new = self._D[:n] + a * a / s
+        d_z = 1.0 / s
+        full = self._max_obs is not None and n >= self._max_obs
+        if full and d_z >= d_new.max():
+            self.n_skipped_ += 1  # the newcomer is the most redundant: keep the data
+            return False
         ell = np.sqrt(s)
         L = self._L
         L[n, :n] = b
         L[n, n] = ell
         c_z = (w - mean_z) / ell
         self._Cb[n] = c_z
-        rhs = np.zeros((p + 1, n + 1))
-        rhs[:p] = self._Cb[: n + 1].T
-        rhs[p, n] = 1.0
-        sol = np.empty_like(rhs)
-        _backward_rows(L, n + 1, rhs, sol)
-        a = sol[p, :n] * -ell
-        d_new = self._D[:n] + a * a / s
-        d_z = 1.0 / s
-        full = self._max_obs is not None and n >= self._max_obs
-        if full and d_z >= d_new.max():
-            L[n, : n + 1] = 0.0  # the newcomer is the most redundant: undo the border
-            self.n_skipped_ += 1
-            return False
+        # block inverse: alpha' = [alpha - a gamma; gamma], gamma = (w - mu(z)) / s
+        gamma = (w - mean_z) / s
+        self._alpha = np.vstack([self._alpha - np.outer(a, gamma), gamma[None]])
         k_nodes = _rbf(z[None], self._grid, sf, self.length_scale_)[0]
         v_z = np.empty(k_nodes.shape[0])
         _vt_times(self._Vb, n, b, v_z)
@@ -798,7 +910,6 @@ class GPLearner:
         self._Wb[n] = w
         self._D[:n] = d_new
         self._D[n] = d_z
-        self._alpha = sol[:p].T.copy()
         self._gmean += np.outer(v_z, c_z)
         self._gvar -= v_z * v_z
         self._n = n + 1
@@ -828,9 +939,14 @@ class GPLearner:
         self.n_dropped_ += 1
 
     def _finish(self, fresh_alpha: bool = False) -> None:
-        """After a change of the data: ``|mu|_H`` and the envelope tables (and ``alpha``
-        from the factor when ``fresh_alpha``)."""
+        """After a change of the data: ``|mu|_H`` and the envelope (and ``alpha`` from
+        the factor when ``fresh_alpha`` or after ``_ALPHA_REFRESH`` incremental changes,
+        so that its rounding cannot accumulate)."""
         n, p = self._n, self._p
+        self._changes = 0 if fresh_alpha else self._changes + 1
+        if self._changes >= _ALPHA_REFRESH:
+            fresh_alpha = True
+            self._changes = 0
         if fresh_alpha:
             sol = np.empty((p, n))
             _backward_rows(self._L, n, np.ascontiguousarray(self._Cb[:n].T), sol)
@@ -893,12 +1009,9 @@ class GPLearner:
 
     def _build_envelope(self, mean: np.ndarray, sd: np.ndarray) -> None:
         """Node values of ``h-``, ``h+``, their sparse tables and the margin (steps 4-5)."""
-        p = mean.shape[1]
-        shape = self.grid_shape_ + (p,)
         self._hlo = mean - self._beta * sd
         self._hhi = mean + self._beta * sd
-        self._tmin = _sparse_table(self._hlo.reshape(shape), np.minimum).reshape(-1, p)
-        self._tmax = _sparse_table(self._hhi.reshape(shape), np.maximum).reshape(-1, p)
+        self._tables = None  # the sparse tables, built at the first query that needs them
         u = _RHO_SLACK * (self._dhi - self._dlo) / self._cells / self.length_scale_
         second = np.sqrt(3.0 * self.sigma_f_) / 8.0 * float(np.sum(u * u))
         first = float(kernel_metric(np.linalg.norm(u), self.sigma_f_))
@@ -1000,88 +1113,40 @@ class GPLearner:
             wl, wh = self._reference(lo2, hi2)
         return wl.reshape(out), wh.reshape(out)
 
-    def _block(self, tab: np.ndarray, fn: np.ufunc, j0: np.ndarray, j1: np.ndarray) -> np.ndarray:
-        """``fn`` over the node blocks ``j0 <= j <= j1`` (``(B, q)`` ints); ``(B, p)``."""
-        k = self._lg[j1 - j0]
-        j1 = j1 - self._pow2m1[k]
-        base = k @ self._lev_stride
-        res = None
-        for choice in itertools.product((0, 1), repeat=self._q):
-            f = base.copy()
-            for a, c in enumerate(choice):
-                f += (j1 if c else j0)[:, a] * self._pos_stride[a]
-            v = np.take(tab, f, axis=0)  # several times faster than fancy indexing of rows
-            if res is None:
-                res = v
-            else:
-                fn(res, v, out=res)
-        return res
+    @property
+    def _tmin(self) -> np.ndarray:
+        """Sparse min table of the node values of ``h-``, flattened to ``(-1, p)``."""
+        return self._sparse_tables()[0]
+
+    @property
+    def _tmax(self) -> np.ndarray:
+        """Sparse max table of the node values of ``h+``, flattened to ``(-1, p)``."""
+        return self._sparse_tables()[1]
+
+    def _sparse_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._tables is None:
+            shape = self.grid_shape_ + (self._p,)
+            self._tables = (
+                _sparse_table(self._hlo.reshape(shape), np.minimum).reshape(-1, self._p),
+                _sparse_table(self._hhi.reshape(shape), np.maximum).reshape(-1, self._p),
+            )
+        return self._tables
 
     def _certified(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interpolant extremes minus/plus the margin (steps 5 and 6); ``(B, q)`` -> ``(B, p)``."""
-        q, b_n = self._q, lo.shape[0]
-        outside = (lo < self._dlo) | (hi > self._dhi)
-        t_lo = (lo - self._dlo) * self._inv_h
-        t_hi = (hi - self._dlo) * self._inv_h
-        for t in (t_lo, t_hi):  # the in-domain part (np.clip is slower)
-            np.maximum(t, 0.0, out=t)
-            np.minimum(t, self._cells, out=t)
-        ends = []  # per box end: the cell holding it and its position in the cell
-        for t in (t_lo, t_hi):
-            i = np.minimum(np.floor(t).astype(np.intp), self._cells - 1)
-            ends.append((i, t - i))
-        n0 = np.ceil(t_lo).astype(np.intp)
-        n1 = np.floor(t_hi).astype(np.intp)
-        if np.all(t_lo == n0) and np.all(t_hi == n1):  # boxes of whole cells: the block
-            wl = self._block(self._tmin, np.minimum, n0, n1) - self.margin_
-            wh = self._block(self._tmax, np.maximum, n0, n1) + self.margin_
-            return self._with_fallback(wl, wh, outside)
-        # the nodes strictly inside: a box end on a node is covered by the end terms. A
-        # node within _END_TOL cells of an end counts as that end (rounding of t): the end
-        # term differs from it by at most 2 _END_TOL fallback_, far inside the slack.
-        n0 = np.minimum(np.floor(t_lo + _END_TOL).astype(np.intp) + 1, self._cells)
-        n1 = np.ceil(t_hi - _END_TOL).astype(np.intp) - 1
-        inner = n0 <= n1
-        n1 = np.maximum(n0, n1)
-        wl = np.full((b_n, self._p), np.inf)
-        wh = np.full((b_n, self._p), -np.inf)
-        for at_end in itertools.product((False, True), repeat=q):
-            S = [a for a in range(q) if at_end[a]]  # axes held at a box end
-            free = [a for a in range(q) if not at_end[a]]  # axes over the inside nodes
-            valid = np.all(inner[:, free], axis=1) if free else np.ones(b_n, bool)
-            if not valid.any():
-                continue
-            for end in itertools.product((0, 1), repeat=len(S)):
-                acc_lo = np.zeros((b_n, self._p))
-                acc_hi = np.zeros((b_n, self._p))
-                for corner in itertools.product((0, 1), repeat=len(S)):
-                    wgt = np.ones(b_n)
-                    j0 = n0.copy()
-                    j1 = n1.copy()
-                    for a, e, c in zip(S, end, corner):
-                        i, f = ends[e]
-                        j0[:, a] = j1[:, a] = i[:, a] + c
-                        wgt = wgt * (f[:, a] if c else 1.0 - f[:, a])
-                    acc_lo += wgt[:, None] * self._block(self._tmin, np.minimum, j0, j1)
-                    acc_hi += wgt[:, None] * self._block(self._tmax, np.maximum, j0, j1)
-                if free:
-                    acc_lo[~valid] = np.inf
-                    acc_hi[~valid] = -np.inf
-                np.minimum(wl, acc_lo, out=wl)
-                np.maximum(wh, acc_hi, out=wh)
-        wl -= self.margin_
-        wh += self.margin_
-        return self._with_fallback(wl, wh, outside)
-
-    def _with_fallback(
-        self, wl: np.ndarray, wh: np.ndarray, outside: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Step 6: boxes reaching outside the domain also get the global fallback."""
-        out_any = outside.any(axis=1)
-        if out_any.any():
-            sel = out_any[:, None]
-            wl = np.where(sel, np.minimum(wl, -self.fallback_), wl)
-            wh = np.where(sel, np.maximum(wh, self.fallback_), wh)
+        tmin, tmax = self._sparse_tables()
+        pad = 2 - self._q  # 1-D runs as 2-D with a dummy axis of a single node
+        lev = np.concatenate([self._lev_stride, np.zeros(pad, np.intp)]).astype(np.int64)
+        pos = np.concatenate([self._pos_stride, np.zeros(pad, np.intp)]).astype(np.int64)
+        cells = np.concatenate([self._cells, np.zeros(pad, np.intp)]).astype(np.int64)
+        fill = np.zeros(pad)
+        wl = np.empty((lo.shape[0], self._p))
+        wh = np.empty_like(wl)
+        _query(tmin, tmax, lev, pos, self._lg.astype(np.int64),
+               self._pow2m1.astype(np.int64), cells, np.concatenate([self._dlo, fill]),
+               np.concatenate([self._dhi, fill]), np.concatenate([self._inv_h, fill]),
+               np.ascontiguousarray(lo), np.ascontiguousarray(hi), self.margin_,
+               self.fallback_, _END_TOL, wl, wh)
         return wl, wh
 
     def cell_bounds(

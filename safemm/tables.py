@@ -8,14 +8,21 @@ cover the box. It is sound whenever the cell bounds are: every point of the box 
 one of those cells, and each cell's bound holds over the whole cell. Boxes that are not
 inside the domain get the underlying bound's global value (its bound over ``[-inf, inf]``).
 
-The tables are rebuilt after every GP update (one vectorised call over all cells).
+The tables are rebuilt after every GP update: a bound that offers ``cell_bounds(lo, hi,
+cells)`` (the GP learner does) returns every cell's bound at once, otherwise one
+vectorised ``box_bounds`` call covers all cells. The 2-D sparse tables are built by a
+compiled kernel into buffers recycled from earlier tables that nothing references any
+more (see :func:`_table_buffer`), which halves the rebuild's memory traffic.
 """
 
 from __future__ import annotations
 
+import sys
+import threading
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from safemm.box import Box
 
@@ -54,6 +61,88 @@ def sparse_table(values: np.ndarray, fn: np.ufunc) -> np.ndarray:
     return out
 
 
+@njit(cache=True)
+def _sparse_tables_2d(vlo, vhi, tmin, tmax):  # pragma: no cover - compiled
+    """:func:`sparse_table` of ``vlo`` under min into ``tmin`` and of ``vhi`` under max
+    into ``tmax`` (2-D, the same entries, partial ones included), on contiguous rows."""
+    gx, gy, p = vlo.shape
+    lx, ly = tmin.shape[0], tmin.shape[1]
+    r = gy * p
+    a_min = tmin.reshape(lx, ly, gx, r)
+    a_max = tmax.reshape(lx, ly, gx, r)
+    src_lo = vlo.reshape(gx, r)
+    src_hi = vhi.reshape(gx, r)
+    for i in range(gx):
+        a_min[0, 0, i, :] = src_lo[i]
+        a_max[0, 0, i, :] = src_hi[i]
+    for kx in range(1, lx):
+        s = 1 << (kx - 1)
+        for i in range(gx):
+            i2 = i + s if i + s < gx else i
+            pm = a_min[kx - 1, 0, i]
+            qm = a_min[kx - 1, 0, i2]
+            om = a_min[kx, 0, i]
+            px = a_max[kx - 1, 0, i]
+            qx = a_max[kx - 1, 0, i2]
+            ox = a_max[kx, 0, i]
+            for t in range(r):
+                om[t] = min(pm[t], qm[t])
+                ox[t] = max(px[t], qx[t])
+    for kx in range(lx):
+        for ky in range(1, ly):
+            sp = (1 << (ky - 1)) * p
+            for i in range(gx):
+                pm = a_min[kx, ky - 1, i]
+                om = a_min[kx, ky, i]
+                px = a_max[kx, ky - 1, i]
+                ox = a_max[kx, ky, i]
+                for t in range(r - sp):
+                    om[t] = min(pm[t], pm[t + sp])
+                    ox[t] = max(px[t], px[t + sp])
+                for t in range(r - sp, r):
+                    om[t] = pm[t]
+                    ox[t] = px[t]
+
+
+_POOL: dict[tuple[int, ...], list[np.ndarray]] = {}
+_POOL_SLOTS = 4
+_POOL_LOCK = threading.Lock()
+_FREE_REFS = 3
+"""References to a pooled array that nobody else holds: the pool's list, the loop
+variable and ``sys.getrefcount``'s argument."""
+
+
+def _table_buffer(shape: tuple[int, ...]) -> np.ndarray:
+    """An uninitialised float array of ``shape``, recycled when possible.
+
+    Up to ``_POOL_SLOTS`` arrays per shape are remembered; one is handed out again only
+    when its reference count shows that only the pool holds it (no table, view or other
+    name refers to it any more), so a live table is never overwritten. A fresh array
+    costs the kernel's zeroing of new pages on top of the writes.
+    """
+    with _POOL_LOCK:
+        slots = _POOL.setdefault(shape, [])
+        for arr in slots:
+            if sys.getrefcount(arr) <= _FREE_REFS:
+                return arr
+        arr = np.empty(shape)
+        if len(slots) < _POOL_SLOTS:
+            slots.append(arr)
+        return arr
+
+
+def _tables(wlo: np.ndarray, whi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sparse min table of ``wlo`` and max table of ``whi`` (as :func:`sparse_table`)."""
+    if wlo.ndim != 3:
+        return sparse_table(wlo, np.minimum), sparse_table(whi, np.maximum)
+    levels = tuple(int(np.floor(np.log2(n))) + 1 for n in wlo.shape[:2])
+    shape = levels + wlo.shape
+    tmin = _table_buffer(shape)
+    tmax = _table_buffer(shape)
+    _sparse_tables_2d(np.ascontiguousarray(wlo), np.ascontiguousarray(whi), tmin, tmax)
+    return tmin, tmax
+
+
 @dataclass(frozen=True, eq=False)
 class TabulatedBound:
     """Range tables of a disturbance bound over a uniform cell grid (1-D or 2-D inputs).
@@ -80,7 +169,23 @@ class TabulatedBound:
 
     @classmethod
     def from_bound(cls, bound, domain: Box, cells) -> TabulatedBound:
-        """Tabulate ``bound.box_bounds`` on ``cells`` cells per axis over ``domain``."""
+        """Tabulate ``bound`` on ``cells`` cells per axis over ``domain``.
+
+        Parameters
+        ----------
+        bound : DisturbanceBound
+            Anything with ``box_bounds(lo, hi)``; if it also has ``cell_bounds(lo, hi,
+            cells)`` returning the bounds of all cells of the grid (or None when it cannot
+            serve that grid), that is used instead of a box query per cell.
+        domain : Box
+            Bounded 1-D or 2-D domain of the bound's inputs.
+        cells : int or sequence of int
+            Cells per axis, in [1, 65535].
+
+        Returns
+        -------
+        TabulatedBound
+        """
         q = domain.dim
         if q not in (1, 2):
             raise ValueError(f"tables support 1-D or 2-D inputs, got a {q}-D domain")
@@ -107,8 +212,7 @@ class TabulatedBound:
         glo, ghi = bound.box_bounds(np.full(q, -np.inf), np.full(q, np.inf))
         wlo, whi = np.asarray(wlo, float), np.asarray(whi, float)
         # 1-D: (L, G, p); 2-D: (Lx, Ly, Gx, Gy, p)
-        tmin = sparse_table(wlo, np.minimum)
-        tmax = sparse_table(whi, np.maximum)
+        tmin, tmax = _tables(wlo, whi)
         return cls(
             domain.lo.copy(),
             domain.hi.copy(),

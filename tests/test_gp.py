@@ -328,6 +328,8 @@ def test_update_matches_refit_and_shrinks_bounds_near_new_data(params):
     gp.update(Z[8:], W[8:])  # several at once
     ref = GPLearner(**params, novelty=None).fit(np.vstack([Z[:8], z_new, Z[8:]]),
                                   np.vstack([W[:8], [[0.05]], W[8:]]))
+    np.testing.assert_allclose(gp._hlo, ref._hlo, atol=1e-9)  # what the tables are built on
+    np.testing.assert_allclose(gp._hhi, ref._hhi, atol=1e-9)
     np.testing.assert_allclose(gp._tmin, ref._tmin, atol=1e-9)
     np.testing.assert_allclose(gp._tmax, ref._tmax, atol=1e-9)
     np.testing.assert_allclose(gp.rkhs_norm_, ref.rkhs_norm_, rtol=1e-9)
@@ -584,3 +586,45 @@ def test_long_stream_stays_bounded_and_sound(q):
     blo, bhi = random_boxes(rng, 400 if q == 1 else 200, lo, hi)
     check_certified(gp, blo, bhi, 200 if q == 1 else 20, 21 if q == 1 else 9,
                     f"stream-{q}d")
+
+
+def test_certified_query_is_the_interpolant_extreme():
+    """1-D: the query is exactly the extreme of the piecewise-linear interpolant of the
+    node values over the box, minus (plus) the margin. 2-D: it lies below the
+    interpolant's minimum (dense sampling) and above the block-of-nodes bound."""
+    rng = np.random.default_rng(13)
+    gp = GPLearner(**QUAD).fit(*smooth_data(rng, 30, -3.0, 13.0, 5.0))
+    nodes = np.linspace(-3.0, 13.0, gp.grid_shape_[0])
+    lo, hi = random_boxes(rng, 300, -3.0, 13.0)
+    lo, hi = np.clip(lo, -3.0, 13.0), np.clip(hi, -3.0, 13.0)
+    wl, wh = gp.box_bounds(lo, hi)
+    for b in range(len(lo)):
+        pts = np.concatenate([[lo[b, 0], hi[b, 0]],
+                              nodes[(nodes > lo[b, 0]) & (nodes < hi[b, 0])]])
+        il = np.stack([np.interp(pts, nodes, gp._hlo[:, o]) for o in range(2)], -1)
+        ih = np.stack([np.interp(pts, nodes, gp._hhi[:, o]) for o in range(2)], -1)
+        np.testing.assert_allclose(wl[b], il.min(0) - gp.margin_, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(wh[b], ih.max(0) + gp.margin_, rtol=0, atol=1e-12)
+    gp2 = GPLearner(**CAR).fit(*smooth_data(rng, 40, CAR["domain_lo"], CAR["domain_hi"], 0.1))
+    shape = gp2.grid_shape_
+    ax = [np.linspace(CAR["domain_lo"][a], CAR["domain_hi"][a], shape[a]) for a in range(2)]
+    hl = gp2._hlo[:, 0].reshape(shape)
+    lo, hi = random_boxes(rng, 200, CAR["domain_lo"], CAR["domain_hi"])
+    lo = np.clip(lo, CAR["domain_lo"], CAR["domain_hi"])
+    hi = np.clip(hi, CAR["domain_lo"], CAR["domain_hi"])
+    wl = gp2.box_bounds(lo, hi)[0][:, 0] + gp2.margin_[0]
+    s = np.linspace(0.0, 1.0, 41)
+    for b in range(len(lo)):
+        gx, gy = np.meshgrid(lo[b, 0] + (hi[b, 0] - lo[b, 0]) * s,
+                             lo[b, 1] + (hi[b, 1] - lo[b, 1]) * s, indexing="ij")
+        fx = np.interp(gx.ravel(), ax[0], np.arange(shape[0]))
+        fy = np.interp(gy.ravel(), ax[1], np.arange(shape[1]))
+        i = np.minimum(fx.astype(int), shape[0] - 2)
+        j = np.minimum(fy.astype(int), shape[1] - 2)
+        tx, ty = fx - i, fy - j
+        interp = ((1 - tx) * (1 - ty) * hl[i, j] + tx * (1 - ty) * hl[i + 1, j]
+                  + (1 - tx) * ty * hl[i, j + 1] + tx * ty * hl[i + 1, j + 1])
+        assert wl[b] <= interp.min() + 1e-12
+        block = hl[int(np.floor(fx.min())):int(np.ceil(fx.max())) + 1,
+                   int(np.floor(fy.min())):int(np.ceil(fy.max())) + 1].min()
+        assert wl[b] >= block - 1e-12
