@@ -131,7 +131,7 @@ class ReturnCertifier:
     """
 
     def __init__(self, system, safety, unsafe, safe: Box, *, residual=None, tau: float = 0.05,
-                 t_max: float = 10.0) -> None:
+                 t_max: float = 10.0, coordinates: str = "law") -> None:
         self.system = system
         self.safety = safety
         self.unsafe = tuple(unsafe)
@@ -151,6 +151,9 @@ class ReturnCertifier:
                 f"cannot certify {type(safety).__name__}: a safety controller needs a "
                 "closed_loop model (feedback law) or a stopping bound (brake)"
             )
+        if coordinates not in ("law", "identity"):
+            raise ValueError(f"coordinates must be 'law' or 'identity', got {coordinates!r}")
+        self.coordinates = coordinates
         self._inv: list = []
         if self.kind == "law":
             self._setup_law()
@@ -225,11 +228,14 @@ class ReturnCertifier:
                 cols.append(vec[:, i].real)
                 k += 1
         vec = np.stack(cols[:n], axis=1)
-        key = (type(self.safety).__name__, np.round(a, 6).tobytes(), np.round(jw, 6).tobytes(),
-               sc.tobytes())
+        key = (type(self.safety).__name__, self.coordinates, np.round(a, 6).tobytes(),
+               np.round(jw, 6).tobytes(), sc.tobytes())
         t = _COORDINATES.get(key)
         if t is None:
-            if hasattr(self.safety, "coordinates"):
+            if self.coordinates == "identity":
+                # the state's own coordinates: no contraction, but tight short tubes
+                t = np.eye(n)
+            elif hasattr(self.safety, "coordinates"):
                 # the law's own error coordinates, designed for this
                 t = np.asarray(self.safety.coordinates(), float)
             else:
@@ -239,17 +245,18 @@ class ReturnCertifier:
                 res = minimize(hull, t0.ravel(), method="Powell",
                                options={"maxfev": 6000, "xtol": 1e-4, "ftol": 1e-6})
                 t = res.x.reshape(n, n) if res.fun < hull(t0.ravel()) else t0
-            if hull(t.ravel()) >= 1e9:
+            if self.coordinates == "law" and hull(t.ravel()) >= 1e9:
                 raise ValueError(
                     "no coordinates found in which the safety law's box embedding contracts "
                     f"(closed-loop eigenvalues {np.round(lam, 3).tolist()})"
                 )
             # rows scaled so that the linear estimate of the invariant box is the unit cube
             # (the estimate's image in the states does not depend on this scaling)
-            v = np.linalg.inv(t)
-            d = np.abs(t @ jw) @ dw
-            r = -np.linalg.solve(metzler(t, v), d + SLACK * np.max(d))
-            t = t / r[:, None]
+            if self.coordinates == "law":
+                v = np.linalg.inv(t)
+                d = np.abs(t @ jw) @ dw
+                r = -np.linalg.solve(metzler(t, v), d + SLACK * np.max(d))
+                t = t / r[:, None]
             _COORDINATES[key] = t
         v = np.linalg.inv(t)
         self.metzler = metzler(t, v)

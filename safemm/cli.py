@@ -445,8 +445,9 @@ def _run(args: argparse.Namespace, scn, reserved: list[Path]) -> int:
 def _serve_until_interrupted() -> KeyboardInterrupt | None:
     """Keep a served viewer alive until Ctrl-C; return the interrupt only if it was a
     SIGTERM (a Ctrl-C here ends the serving, not the run)."""
-    print("serving the recording; press Ctrl-C to stop", file=sys.stderr)
     try:
+        # inside the try: a Ctrl-C right after the line is read still ends the serving
+        print("serving the recording; press Ctrl-C to stop", file=sys.stderr, flush=True)
         while True:
             time.sleep(1.0)
     except _Terminated as exc:

@@ -123,6 +123,18 @@ class _DualOps:
     """Elementary functions on :class:`Dual` (tight ranges, sound derivative ranges)."""
 
     @staticmethod
+    def soft_clip(a: Dual, lim: float, knee: float) -> Dual:
+        """Soft clip on a :class:`Dual`: monotone, slope 1 inside ``[-knee, knee]`` and
+        ``sech^2`` of the distance beyond it outside."""
+        lo, hi = _soft_clip(a.lo, lim, knee), _soft_clip(a.hi, lim, knee)
+        s_lo, s_hi = _soft_clip_slope(a.lo, lim, knee), _soft_clip_slope(a.hi, lim, knee)
+        touches = (a.hi >= -knee) & (a.lo <= knee)
+        dhi = np.where(touches, 1.0, np.maximum(s_lo, s_hi))
+        dlo = np.minimum(s_lo, s_hi)
+        return a._chain(lo, hi, dlo, dhi)
+
+
+    @staticmethod
     def sin(a: Dual) -> Dual:
         lo, hi = _sin_range(a.lo, a.hi)
         dlo, dhi = _cos_range(a.lo, a.hi)
@@ -170,8 +182,28 @@ class _DualOps:
         return a._chain(lo, hi, dlo, dhi)
 
 
+def _soft_clip(v, lim, knee):
+    """Identity on ``[-knee, knee]``, then ``knee + (lim - knee) tanh((|v| - knee) / (lim -
+    knee))`` with the sign of ``v``: C1, monotone, values in ``(-lim, lim)``."""
+    a = np.abs(v)
+    r = lim - knee
+    out = np.where(a <= knee, a, knee + r * np.tanh((a - knee) / r))
+    return np.sign(v) * out
+
+
+def _soft_clip_slope(v, lim, knee):
+    a = np.abs(v)
+    t = np.tanh(np.maximum(a - knee, 0.0) / (lim - knee))
+    return np.where(a <= knee, 1.0, 1.0 - t * t)
+
+
 class _NumpyOps:
     """The same functions on points (numpy arrays)."""
+
+    @staticmethod
+    def soft_clip(a, lim: float, knee: float):
+        """:func:`_soft_clip`: exact inside ``[-knee, knee]``, saturating smoothly to ``lim``."""
+        return _soft_clip(np.asarray(a, float), float(lim), float(knee))
 
     sin = staticmethod(np.sin)
     cos = staticmethod(np.cos)

@@ -175,6 +175,9 @@ class Episode:
     cells: tuple[int, ...]
     certifier: object | None = None
     """The :class:`~safemm.certify.ReturnCertifier` of the safety controller, if any."""
+    predictor: object | None = None
+    """A certifier in the state's own coordinates for the feedback law's sound one-step
+    tubes (the prediction a fallback step is checked against), if the law has a model."""
 
 
 def _table_cells(domain: Box, cells) -> tuple[int, ...]:
@@ -297,8 +300,16 @@ def build_episode(scn, *, plant=None) -> Episode:
         config=scenario_to_dict(scn),
         mjcf_path=_scene_path(plant),
     )
+    predictor = None
+    if hasattr(safety, "closed_loop"):
+        from safemm.certify import ReturnCertifier
+
+        predictor = ReturnCertifier(system, safety, scn.unsafe, scn.safe, tau=scn.h / 4,
+                                    t_max=scn.h, coordinates="identity",
+                                    residual=None if scn.planner.residual is None
+                                    else np.asarray(scn.planner.residual, float))
     return Episode(scn, system, plant, gp, planner, controller, info, domain,
-                   _table_cells(domain, g.cells), certifier)
+                   _table_cells(domain, g.cells), certifier, predictor)
 
 
 def _certification(scn, system, safety, gp, domain, planner):
@@ -570,9 +581,9 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> Ste
     elif dec.certificate is not None and dec.safety_offset is not None:
         # the safety law from a certified plan: the certificate's box at this time
         predicted = dec.certificate.box_at(dec.safety_offset)
-    elif ep.certifier is not None and ep.certifier.kind == "law":
+    elif ep.predictor is not None:
         # no certificate in force: the law's sound one-step tube from the measured state
-        one = ep.certifier.tube(bound, np.asarray(x, float), info.h)
+        one = ep.predictor.tube(bound, np.asarray(x, float), info.h)
         if one is not None:
             predicted = one
     out = plant.step(dec.action)

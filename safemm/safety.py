@@ -118,8 +118,8 @@ class QuadReturn:
     ``u2 = (-(p1+p2) g omega - p1 p2 g phi - p3^2 e3 + (p3+p4) e4) / g``, written as
     ``a_phi (phi - phi_c) + a_omega omega`` with the lateral terms' tilt command
     ``phi_c = max_tilt tanh(...)`` bounded (linear near the hover point, so far from it
-    the vehicle never tilts over), and clipped to ``U`` (the certificate only admits boxes
-    on which it is not clipped, where the closed loop is then exactly the unclipped one);
+    the vehicle never tilts over), exact up to 80 % of ``u2_share`` of ``U`` and
+    saturating smoothly beyond (``soft_clip``, so it never leaves ``U``);
     the vertical acceleration a smooth saturation
     (``ssat``: ``r tanh(a / r)``, slope 1 at 0) ``a_z = ssat(-p6 e6 - p5 vz)`` into
     ``(-(F0 - m_dn), a_up)`` and the thrust ``u1 = (F0 + a_z) / cos(theta)``, so that
@@ -145,6 +145,9 @@ class QuadReturn:
     """``Y``: horizontal error beyond which the position term saturates (m)."""
     max_tilt: float = 0.5
     """Bound on the tilt the lateral terms may command (rad)."""
+    u2_share: float = 0.98
+    """Share of ``U``'s roll range the law may use: the linear law, exact up to 80 % of
+    that, saturates smoothly towards it (``soft_clip``)."""
     z_span: float = 2.0
     """``Z``: vertical error beyond which the position term saturates (m)."""
     m_dn: float = 1.5
@@ -166,6 +169,8 @@ class QuadReturn:
                 f"the wind feed-forward w2_ff = {self.wind_ff[1]:g} leaves no thrust margin: "
                 f"a_g - w2_ff = {f0:g} must exceed m_dn = {self.m_dn:g}"
             )
+        if not 0 < self.u2_share <= 1:
+            raise ValueError(f"QuadReturn.u2_share must lie in (0, 1], got {self.u2_share!r}")
         if len(self.poles) != 6 or not all(np.isfinite(p) and p > 0 for p in self.poles):
             raise ValueError(f"QuadReturn.poles must be six positive numbers, got {self.poles!r}")
         for name in ("y_span", "z_span", "max_tilt", "m_dn", "a_up", "sample_dt"):
@@ -224,7 +229,8 @@ class QuadReturn:
         lateral = ey * a_y + vy * a_v
         phi_c = self.max_tilt * ops.tanh(lateral * (-1.0 / (a_phi * self.max_tilt)))
         raw = (phi - phi_c) * a_phi + om * a_om
-        return u1, raw
+        lim = self.u2_share * min(-self.input_box.lo[1], self.input_box.hi[1])
+        return u1, ops.soft_clip(raw, lim, 0.8 * lim)
 
     def _roll_gains(self):
         """Coefficients of ``phi``, ``omega``, ``ey``, ``vy`` in the linear roll law."""

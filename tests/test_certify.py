@@ -23,6 +23,7 @@ def _expr(x, ops):
         ops.sin(a) * ops.cos(b) + ops.tanh(c * 2.0) - a * b,
         ops.ssat(a * 3.0 + c, -1.5, 2.5) / (ops.cos(b * 0.5) + 1.5),
         ops.tan(b * 0.4) * (c - a) * (-0.7),
+        ops.soft_clip(a * 4.0 - b, 3.0, 2.0),
     ]
 
 
@@ -230,3 +231,26 @@ def test_a_terminal_box_that_cannot_be_certified_is_refused(tmp_path):
 
 def test_quad_return_is_a_certifiable_law():
     assert isinstance(_quad_certifier(0.01)[2], QuadReturn)
+
+
+def test_mujoco_car_error_while_braking_scales_with_speed():
+    """The brake certificate reads the MuJoCo car's residual as proportional to the speed
+    (its hub servos hold it at rest). Checked on the plant: braking from several speeds,
+    each step's deviation from eqs. (13)-(15) restarted at the step start stays within
+    ``r h |v_k|``."""
+    scn = load_scenario("car")
+    ep = build_episode(scn)
+    plant, system, brake = ep.plant, ep.system, ep.controller.safety
+    r = np.asarray(scn.planner.residual)
+    for v0, psi in ((4.5, 0.0), (2.0, 0.6), (-1.5, -0.3)):
+        x = plant.reset(np.array([-1.5, 0.5, psi, v0]))
+        for _ in range(6):
+            u = brake(x)
+            sol = solve_ivp(lambda t, y: system.f(y, u, plant.truth(y[:2][None])[0]),
+                            (0, scn.h), x, rtol=1e-10, atol=1e-12)
+            x_next = plant.step(u).x
+            dev = np.abs(x_next - sol.y[:, -1])
+            allowed = r * scn.h * abs(x[3]) + 1e-9
+            assert np.all(dev[[0, 1, 3]] <= allowed[[0, 1, 3]]), (v0, x, dev, allowed)
+            x = x_next
+    plant.close()

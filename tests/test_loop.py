@@ -88,7 +88,9 @@ def test_fallback_shifts_the_saved_plan_then_uses_the_safety_controller():
     saved = records[1].plan_inputs
     for i in range(1, 5):  # the saved plan's remaining actions, in order
         np.testing.assert_allclose(records[1 + i].u, saved[i])
-    assert not records[6].containment_checked  # the safety feedback law drives step 6
+    # the safety feedback law drives step 6: checked against its sound one-step tube
+    assert records[6].mode == "fallback" and records[6].containment_checked
+    assert records[6].contained
     assert s["unsafe_entries"] == 0
     assert s["containment"]["violations"] == 0
 

@@ -177,11 +177,13 @@ def test_mujoco_quad_is_the_paper_quad():
     assert (s.plant, s.truth, s.scene, s.physics_dt) == (
         "mujoco", "reference_wind", "scene_wind.xml", 0.001
     )  # fmt: skip
-    same = {"name", "description", "plant", "scene", "physics_dt"}
+    same = {"name", "description", "plant", "scene", "physics_dt", "planner"}
     for f in dataclasses.fields(Scenario):
         if f.name not in same:
             assert getattr(s, f.name) == getattr(paper, f.name), f.name
-
+    # the planner differs only by the MuJoCo plant's measured model error
+    assert dataclasses.replace(s.planner, residual=None) == paper.planner
+    assert s.planner.residual is not None
 
 # ---------------------------------------------------------------------------------------
 # Round trips
