@@ -491,10 +491,13 @@ class GPLearner:
        ``cells + 1`` nodes per axis (the posterior on the nodes is updated with the
        factor), and range-min (range-max) sparse tables are built over them. For a box, the
        extreme of the piecewise-multilinear interpolant over it is attained on the
-       product of the per-axis sets {box ends, nodes strictly inside}; grouping those
-       points by the axes at a box end bounds it with 25 block look-ups in 2-D (5 in 1-D):
-       the interior block, the edges as weighted sums of two node-row blocks, the corners
-       as bilinear interpolation. The certified bound is that minus (plus) ``margin_``.
+       product of the per-axis sets {box ends, nodes strictly inside}. Grouped by the
+       axes held at a box end, those points are bounded (exactly in 1-D) by the block of
+       nodes strictly inside, the edges (in 2-D) as weighted sums of the minima of two
+       node rows, and the corners by bilinear interpolation, all O(1) from the tables
+       (a compiled loop over the boxes). The certified bound is that minus (plus)
+       ``margin_``. The planner's cell tables come from the same interpolant
+       (:meth:`cell_bounds`).
     6. Outside the domain, ``|mu(z)| = |<mu, phi(z)>_H| <= |mu|_H sqrt(sigma_f)`` and
        ``0 <= sd(z) <= sqrt(sigma_f)``, so ``-fallback_ <= h- <= h+ <= fallback_``. A box
        reaching outside the domain (infinite corners included) gets the min (max) of its

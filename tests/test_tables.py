@@ -9,7 +9,7 @@ from threadpoolctl import threadpool_limits
 
 from safemm.box import Box
 from safemm.gp import GPLearner
-from safemm.tables import TabulatedBound
+from safemm.tables import _POOL, TabulatedBound
 
 QUAD = dict(sigma_f=5.0, length_scale=2.0, sigma_n=0.1, domain_lo=-3.0, domain_hi=13.0)
 CAR = dict(sigma_f=0.01, length_scale=1.5, sigma_n=0.001, domain_lo=[-3.0, -7.0],
@@ -91,3 +91,26 @@ def test_tables_are_sound_against_dense_sampling(params, cells):
     if q == 1:  # the learner's 1-D query is the interpolant's extreme: tables cover more
         gl, gh = gp.box_bounds(lo, hi)
         assert np.all(wl <= gl + 1e-12) and np.all(wh >= gh - 1e-12)
+
+
+def test_recycled_buffers_never_overwrite_a_live_table():
+    """2-D tables are built into recycled buffers: one still referenced (by a table or a
+    view of its array) keeps its values when later tables are built; a dropped one is
+    reused."""
+    gp, dom = learner(CAR, 40, 5, novelty=None)
+    first = TabulatedBound.from_bound(gp, dom, (120, 120))
+    keep = first.tmin.copy(), first.tmax.copy()
+    view = first.tmax[:, None]  # a view holds its base alive too
+    rng = np.random.default_rng(6)
+    for _ in range(6):  # more tables than the pool has slots, each after new data
+        gp.update(rng.uniform(dom.lo, dom.hi), [0.05])
+        other = TabulatedBound.from_bound(gp, dom, (120, 120))
+        assert other.tmin is not first.tmin and other.tmax is not first.tmax
+    np.testing.assert_array_equal(first.tmin, keep[0])
+    np.testing.assert_array_equal(first.tmax, keep[1])
+    np.testing.assert_array_equal(view[:, 0], keep[1])
+    # once nothing refers to the tables, the next one is built in pooled buffers
+    del first, other, view
+    again = TabulatedBound.from_bound(gp, dom, (120, 120))
+    slots = _POOL[again.tmin.shape]
+    assert any(again.tmin is a for a in slots) and any(again.tmax is a for a in slots)
