@@ -469,10 +469,16 @@ def run_scenario(
 
     if int(threads) < 1:
         raise ValueError(f"threads must be positive, got {threads!r}")
+    from threadpoolctl import threadpool_limits
+
     threads_before = numba.get_num_threads()
     numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
     try:
-        return _run(scn, loggers, steps, plant, frames, progress, on_step)
+        # one BLAS thread: the loop's small triangular solves (GP posteriors at a few
+        # hundred points) took 23 ms with OpenBLAS's two threads on the loaded 2-core
+        # machine, 0.05 ms with one
+        with threadpool_limits(1):
+            return _run(scn, loggers, steps, plant, frames, progress, on_step)
     finally:
         numba.set_num_threads(threads_before)
 
