@@ -349,21 +349,38 @@ def _certification(scn, system, safety, gp, domain, planner):
     return certifier, (start if start.certified else None), terminal
 
 
+def _hover_target(scn, margin: float) -> np.ndarray:
+    """The quadrotor's default hover point: in the safe box shrunk by ``margin`` on
+    ``(y, z)``, the point farthest from every unsafe box (a 41 x 41 grid), the nearest to
+    the start among equally far ones."""
+    lo, hi = scn.safe.lo[[0, 2]].copy(), scn.safe.hi[[0, 2]].copy()
+    x0 = np.asarray(scn.x0, float)[[0, 2]]
+    lo = np.where(np.isfinite(lo), lo, x0 - 10.0)
+    hi = np.where(np.isfinite(hi), hi, x0 + 10.0)
+    m = np.minimum(0.5 * (hi - lo), margin)
+    axes = [np.linspace(lo[i] + m[i], hi[i] - m[i], 41) for i in range(2)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
+    clearance = np.full(len(pts), np.inf)
+    for b in scn.unsafe:
+        blo, bhi = b.lo[[0, 2]], b.hi[[0, 2]]
+        gap = np.maximum(np.maximum(blo - pts, pts - bhi), 0.0)
+        clearance = np.minimum(clearance, np.linalg.norm(gap, axis=1))
+    best = clearance >= np.max(clearance) - 1e-9
+    d0 = np.where(best, np.linalg.norm(pts - x0, axis=1), np.inf)
+    return pts[int(np.argmin(d0))]
+
+
 def _make_safety(scn, system, gp, plant):
     """The scenario's safety controller, fixed for the whole run: the quadrotor's hover
-    target is the start's ``(y, z)`` moved into the safe box by its margin, and its wind
-    feed-forward the initial GP mean there."""
+    target (``safety.target``, else :func:`_hover_target`) and its wind feed-forward,
+    the initial GP mean there."""
     if system.name != "quadrotor":
         return make_safety(system, scn.h, scn.input_box, scn.safe)
     s = scn.safety
     if s.target is not None:
         target = np.asarray(s.target, float)
     else:
-        lo, hi = scn.safe.lo[[0, 2]], scn.safe.hi[[0, 2]]
-        mid = 0.5 * (lo + hi)
-        margin = np.minimum(0.5 * (hi - lo), s.margin)
-        target = np.clip(np.asarray(scn.x0, float)[[0, 2]], lo + margin, hi - margin)
-        target = np.where(np.isfinite(target), target, mid)
+        target = _hover_target(scn, s.margin)
     wind_ff = gp.predict(np.array([[target[1]]]))[0][0]
     # the period at which the plant samples the law: its feedback period or physics step
     dt = getattr(plant, "policy_dt", None) or getattr(plant, "dt", None) or ODE_POLICY_DT

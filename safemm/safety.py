@@ -143,7 +143,7 @@ class QuadReturn:
     """``p1..p4`` of the lateral and ``p5, p6`` of the vertical error dynamics (1/s)."""
     y_span: float = 2.0
     """``Y``: horizontal error beyond which the position term saturates (m)."""
-    max_tilt: float = 0.5
+    max_tilt: float = 0.7
     """Bound on the tilt the lateral terms may command (rad)."""
     u2_share: float = 0.98
     """Share of ``U``'s roll range the law may use: the linear law, exact up to 80 % of

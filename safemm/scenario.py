@@ -380,8 +380,9 @@ class SafetyConfig:
     proof of Assumption 1."""
     target: tuple[float, ...] | None = None
     """Quadrotor: hover point ``(y, z)`` of the station keeping (m), inside the safe box.
-    None: the start's ``(y, z)`` moved into the safe box by ``margin``."""
-    margin: float = 1.0
+    None: the point of the safe box (shrunk by ``margin``) farthest from every unsafe box,
+    the nearest to the start among equally far ones."""
+    margin: float = 0.5
     """Quadrotor: distance of the default hover point from the safe box's faces (m),
     at most half the box's width."""
     tau: float = 0.05

@@ -87,14 +87,10 @@ CAR = [name for name in LOGGED if CASES[name].scenario == "car"]
 QUAD = [name for name in LOGGED if CASES[name].scenario == "quad"]
 SHIFTED = [name for name in LOGGED if CASES[name].shift]
 
-UNSAFE_FINDINGS = {
-    "quad_drift_to_pillar": (
-        "measured: QuadReturn from (y, vy, z, vz, theta, omega) = (4.3, 1.0, -0.5, 0, 0, 0) "
-        "enters unsafe[1] (the pillar y in [5, 6], z in [-1, 10]) during steps 3-7, "
-        "y up to 5.11 m at z about -0.6; the hover target (4.0, -1.0) lies 1 m from the "
-        "pillar and at its bottom face, and the quad scenario certifies no return"
-    ),
-}
+UNSAFE_FINDINGS: dict[str, str] = {}
+"""Cases measured to enter an unsafe box (none since the hover target keeps its
+distance from the obstacles: from (4.3, 1.0, -0.5, 0, 0, 0) the vehicle now turns at
+y = 4.997 m, 3 mm before the pillar)."""
 
 
 def _can_render() -> bool:
