@@ -189,6 +189,14 @@ class Planner:
         self._lib_hi = np.zeros((0, n))
         self._lib_cert: list = []
         self._free = Box(np.full(n, -np.inf), np.full(n, np.inf))
+        width = np.where(np.isfinite(self.safe.width) & (self.safe.width > 0), self.safe.width, 1.0)
+        self._scale = width
+        # the final speed's share in "gentle": components without a position meaning are
+        # those the unsafe boxes leave free
+        free = np.ones(n, bool)
+        for b in self.unsafe:
+            free &= ~(np.isfinite(b.lo) | np.isfinite(b.hi))
+        self._speed_weight = np.where(free, 0.5 / width, 0.0)
 
     # -- certified return sets -----------------------------------------------------------
     def reset_library(self) -> None:
@@ -462,7 +470,8 @@ class Planner:
     POOL = 24
     """Feasible candidates kept per explore solve for the return certification."""
     CERTIFY_ROUNDS = 2
-    """Rounds of ``certify_top`` candidates tried before an explore solve gives up."""
+    """Rounds of the ``certify_top`` cheapest candidates tried, before a last round of the
+    gentlest ones (smallest final box and final speed)."""
 
     def _keep_feasible(self, pool: dict, batch, tube, viol, cost) -> None:
         """Add the batch's feasible candidates to ``pool`` (the cheapest :data:`POOL`)."""
@@ -480,11 +489,19 @@ class Planner:
         ``(best, tube, certificate, boxes sent)`` with ``best = (violation, cost, inputs)``;
         the violation is ``1e-3`` (just infeasible) when none is certified."""
         ranked = sorted(pool.values(), key=lambda e: e[0])
+        # the cheapest plans go furthest and are the hardest to return from: the last
+        # round takes the gentlest ones (smallest final box, then cost) instead
+        gentle = sorted(ranked[self.CERTIFY_ROUNDS * self.certify_top:],
+                        key=lambda e: float(np.sum((e[2].hi[0, -1] - e[2].lo[0, -1])
+                                                   / self._scale)
+                                            + np.sum(np.abs(e[2].hi[0, -1] + e[2].lo[0, -1])
+                                                     * self._speed_weight)))
+        rounds = [ranked[r * self.certify_top:(r + 1) * self.certify_top]
+                  for r in range(self.CERTIFY_ROUNDS)] + [gentle[: self.certify_top]]
         sent = 0
-        for r in range(self.CERTIFY_ROUNDS):
-            chunk = ranked[r * self.certify_top:(r + 1) * self.certify_top]
+        for chunk in rounds:
             if not chunk:
-                break
+                continue
             lo = np.stack([e[2].lo[0, -1] for e in chunk])
             hi = np.stack([e[2].hi[0, -1] for e in chunk])
             certs = self.certify_final(bound, lo, hi)
