@@ -7,25 +7,27 @@ current disturbance bound ``[w_lo, w_hi]`` (the GP band), with the same kind of 
 reachability as the planner:
 
 Feedback laws (``hold = "continuous"``, e.g. :class:`~safemm.safety.QuadReturn`)
-    The closed loop ``x' = F(x, w) = f(x, pi(x), w)`` is integrated in the coordinates
-    ``z = T (x - x_e)`` that diagonalise its linearisation at the hover state ``x_e``
-    (real eigenvectors, or real and imaginary parts of complex ones), with a sound
-    *face-wise* step (Müller's theorem): over a sub-step of length ``tau``, the lower
-    face ``i`` moves with slope ``a_i`` when ``a_i <= G_i(z, w)`` for every ``z`` whose
-    ``i``-th component lies in the band the face sweeps and whose other components lie in
-    the sub-step's enclosure ``E``, and every ``w`` in the bound over ``E`` (likewise the
-    upper faces with ``b_i >=``). ``G_i`` is enclosed by the mean-value form
+    The closed loop ``x' = F(x, w) = f(x, pi(x), w)`` is integrated in coordinates
+    ``z = T (x - x_e)``: the law's own error coordinates (``coordinates()``), in which its
+    linearisation at the hover state ``x_e`` is upper bidiagonal with positive couplings,
+    or, for a law without them, a search from its eigenvectors. The step is sound and
+    *face-wise* (Müller's theorem): over a sub-step of length ``tau`` the lower face ``i``
+    moves with slope ``a_i`` when ``a_i <= G_i(z, w)`` for every ``z`` whose ``i``-th
+    component lies in the band the face sweeps and whose other components lie in the
+    sub-step's enclosure ``E``, and every ``w`` in the bound over ``E`` (likewise the upper
+    faces with ``b_i >=``). ``G_i`` is enclosed by the mean-value form
     ``G_i(p) + J(E) (z - p)``, ``J = T (dF/dx) T^-1`` enclosed over ``E`` by interval
     arithmetic with interval derivatives (:mod:`safemm.interval`). Evaluating each face
-    with its own coordinate fixed keeps the stabilising diagonal of the feedback that an
-    interval of ``pi_safe`` over the whole box loses (measured in
-    ``benchmarks/bench_certify.py``: in the state's own coordinates the boxes of a
-    PD-controlled double integrator cannot shrink at all, see ``tests/test_certify.py``).
-    The tube ends certified when a node box lies inside a box ``Z_inv`` around ``x_e``
-    on whose faces the field points inwards for every admissible ``w`` (Nagumo's
-    condition: ``Z_inv`` is forward invariant), and ``Z_inv`` lies in the safe box.
-    The plant samples the law every ``sample_dt``; the error this makes,
-    ``|pi(x_k) - pi(x(t))| <= sample_dt |d pi / dx| |x'|``, is added to the slopes.
+    with its own coordinate fixed keeps the stabilising diagonal of the feedback, which an
+    interval of ``pi_safe`` over the whole box loses: in the state's own coordinates the
+    box embedding of a PD-controlled double integrator has a growing width mode
+    (``w'' = -k_d w' + k_p w``), so its boxes cannot shrink. The tube ends certified when a
+    node box lies inside a box ``Z_inv`` around ``x_e`` on whose faces the field points
+    inwards for every admissible ``w`` (Nagumo's condition, checked on faces cut into
+    parts: ``Z_inv`` is forward invariant), and ``Z_inv`` lies in the safe box and avoids
+    the unsafe boxes. The plant samples the law every ``sample_dt``; the error this
+    makes, ``|pi(x_k) - pi(x(t))| <= |d pi / dx| sample_dt |x'|``, is added to the slopes.
+    The law's inputs must stay unclipped inside ``U`` on every box.
 
 Step-held brakes (``hold = "step"``, :class:`~safemm.safety.Brake`)
     The car comes to rest: :meth:`~safemm.safety.Brake.stopping` bounds the speed at
@@ -310,14 +312,13 @@ class ReturnCertifier:
             ok[i] = good
         return ok
 
-    def _slopes(self, bound, zlo, zhi, a, b, tau, eb_lo=None, eb_hi=None):
+    def _slopes(self, bound, zlo, zhi, a, b, tau):
         """Verified face slopes. Returns ``(a_star, b_star, E_lo, E_hi, x_lo, x_hi, ok)``:
         lower bounds of ``G_i`` on the lower faces swept with slopes ``a`` and upper bounds
-        on the upper faces swept with ``b``, over the enclosure ``E`` they imply (or over
-        the given ``eb`` box holding it, whose Jacobian is then reused)."""
+        on the upper faces swept with ``b``, over the enclosure ``E`` they imply."""
         e_lo = zlo + tau * np.minimum(a, 0.0)
         e_hi = zhi + tau * np.maximum(b, 0.0)
-        j_lo, j_hi = (e_lo, e_hi) if eb_lo is None else (eb_lo, eb_hi)
+        j_lo, j_hi = e_lo, e_hi
         xlo, xhi = self._x_box(j_lo, j_hi)
         gi = list(self.system.gp_inputs)
         wlo, whi = bound.box_bounds(xlo[:, gi], xhi[:, gi])
@@ -557,7 +558,7 @@ class ReturnCertifier:
             spread = b0 - a0
             a = a0 - 0.5 * np.abs(spread) - 0.1 * np.abs(a0) - 1e-6
             b = b0 + 0.5 * np.abs(spread) + 0.1 * np.abs(b0) + 1e-6
-            # an outer box for the Jacobian, reused while the enclosure stays inside it
+            # first guess: the slopes on the start box, widened; verified and grown below
             ok = np.zeros(len(ia), bool)
             fa, fb = a.copy(), b.copy()
             f_elo, f_ehi = zl.copy(), zh.copy()
