@@ -147,14 +147,24 @@ class Tube:
 
     def select(self, i) -> Tube:
         """The tube of sequence ``i`` (``N = 1``), or of the sequences an index array or
-        boolean mask picks."""
+        boolean mask picks.
+
+        The arrays are copies, never views: a selected tube is kept (the plan in force,
+        the step record, the return pool) while its batch is not, and a view would keep
+        the whole batch alive (measured on version 1: about 4 MB per step, 1.8 GB after
+        400 quadrotor steps; ``tests/test_memory.py``).
+        """
         sl = slice(i, i + 1) if np.ndim(i) == 0 else np.asarray(i)
+
+        def take(a):
+            return np.array(a[sl], copy=True)
+
         return Tube(
-            self.lo[sl],
-            self.hi[sl],
-            None if self.enc_lo is None else self.enc_lo[sl],
-            None if self.enc_hi is None else self.enc_hi[sl],
-            self.certified[sl],
+            take(self.lo),
+            take(self.hi),
+            None if self.enc_lo is None else take(self.enc_lo),
+            None if self.enc_hi is None else take(self.enc_hi),
+            take(self.certified),
             self.t,
             self.substeps,
             self.method,

@@ -12,7 +12,9 @@ Entity tree (``<plane>`` is e.g. ``X_Y`` or ``psi_v``)::
         enclosures           certified enclosures of the sub-steps (lighter)
         predicted            box predicted for the next state (cleared when there is
                              none; labelled with the mode when no tube is drawn)
-        path                 the plant's trajectory so far
+        path                 the plant's trajectory so far: the open piece (at most
+                             RerunLogger.PATH_PIECE_STEPS steps, re-logged each step)
+        path/<j>             closed pieces, logged once each (the .rrd grows linearly)
         state                the plant's current state
     gp/<output>/...          1-D input: mean, band, bounds, truth, obs against the input
     gp/mean|sd|truth/...     2-D input: images over the grid with the observations
@@ -225,13 +227,39 @@ class RerunLogger:
         self.disconnect_on_end = bool(disconnect_on_end)
         self.flush_timeout_s = float(flush_timeout_s)
         self.info: RunInfo | None = None
-        self._paths: dict[tuple[int, int], list[np.ndarray]] = {}
+        self._paths: dict[tuple[int, int], list[np.ndarray]] = {}  # the open piece's segments
+        self._path_steps = 0  # steps in the open piece of the path
+        self._path_pieces = 0  # closed pieces logged so far
         self._extents: dict[tuple[int, int], Box] = {}
         self._mode: str | None = None
         self._last_time: tuple[int, float] | None = None  # (step, t) after the last step
         self._ended = False
 
+    PATH_PIECE_STEPS = 20
+    """Steps per closed piece of the drawn path (see :meth:`_log_path`)."""
+
     # -- helpers ---------------------------------------------------------------------------
+    def _log_path(self, plane, root: str, seg: np.ndarray, closing: bool) -> None:
+        """Draw the path with a size per step bounded in the length of the run.
+
+        Re-logging the whole path every step made the ``.rrd`` grow quadratically. The
+        path is drawn in pieces of :attr:`PATH_PIECE_STEPS` steps: ``<root>/path`` holds
+        the open piece (re-logged each step, at most that many steps long); when it is
+        full it is logged once to ``<root>/path/<j>``, where it stays, ``<root>/path`` is
+        cleared and the next piece starts at its last point. At every step of the time
+        line the pieces together draw the whole path so far.
+        """
+        pts = self._paths[plane]
+        pts.append(seg)
+        xy = np.vstack(pts)
+        strip = rr.LineStrips2D([_flip(xy)], colors=PATH_COLOR, radii=rr.Radius.ui_points(2.0), draw_order=15.0)
+        if closing:
+            self.rec.log(f"{root}/path/{self._path_pieces}", strip)
+            self.rec.log(f"{root}/path", rr.Clear(recursive=False))
+            self._paths[plane] = [xy[-1:]]
+        else:
+            self.rec.log(f"{root}/path", strip)
+
     def _planes(self) -> list[tuple[int, int]]:
         info = self.info
         return [tuple(info.plane)] + [tuple(p) for p in info.extra_planes]
@@ -247,6 +275,7 @@ class RerunLogger:
             raise TypeError(f"info must be a RunInfo, got {type(info).__name__}")
         self.info = info
         rec = self.rec
+        self._path_steps = self._path_pieces = 0
         for plane in self._planes():
             dims, root, ext = list(plane), plane_path(info, plane), plane_extent(info, plane)
             m, s = _boxes(info.safe.lo, info.safe.hi, dims, ext)
@@ -285,6 +314,8 @@ class RerunLogger:
         self._time(record.k, record.t)
         color = MODE_COLORS[record.mode]
         label = MODE_LABELS[record.mode]
+        self._path_steps += 1
+        closing = self._path_steps >= self.PATH_PIECE_STEPS
         for plane in self._planes():
             dims, root, ext = list(plane), plane_path(info, plane), self._extents[plane]
             # a step without a new plan may have no tube (only safety actions in force), a
@@ -309,10 +340,11 @@ class RerunLogger:
                                                         radii=rr.Radius.ui_points(2.0), draw_order=13.0))
             else:
                 rec.log(f"{root}/predicted", rr.Clear(recursive=False))
-            seg = np.asarray(record.plant_path, float)[:, dims]
-            self._paths[plane].append(seg)
-            rec.log(f"{root}/path", rr.LineStrips2D([_flip(np.vstack(self._paths[plane]))], colors=PATH_COLOR, radii=rr.Radius.ui_points(2.0), draw_order=15.0))
+            self._log_path(plane, root, np.asarray(record.plant_path, float)[:, dims], closing)
             rec.log(f"{root}/state", rr.Points2D(_flip(np.asarray(record.x_next, float)[dims][None]), colors=_rgba(color, 255), radii=rr.Radius.ui_points(6.0), draw_order=20.0))
+        if closing:
+            self._path_pieces += 1
+            self._path_steps = 0
         for name, v in zip(info.state_names, np.asarray(record.x, float)):
             rec.log(f"series/state/{name}", rr.Scalars(float(v)))
         for name, v in zip(info.input_names, np.asarray(record.u, float)):
