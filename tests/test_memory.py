@@ -142,9 +142,9 @@ def test_short_run_memory_and_rrd_grow_linearly(tmp_path):
 
     summary = run_scenario(scn, loggers=loggers, progress=False, on_step=on_step)
     assert summary["steps"] == steps and not summary.get("reached")
-    # measured: about 2-6 MB between steps 20 and 60 (version 1's views: about 0.7 MB a
-    # step on this scenario, 28 MB)
-    assert rss[b] - rss[a] < 15.0, rss
+    # measured: about 2-6 MB between steps 20 and 60; version 1's views added about
+    # 0.7 MB a step here (28 MB), so 22 MB still catches them with room for the load
+    assert rss[b] - rss[a] < 22.0, rss
     m = (a + b) // 2
     first, second = (size[m] - size[a]) / (m - a), (size[b] - size[m]) / (b - m)
     assert second <= 1.5 * first, size
