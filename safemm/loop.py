@@ -265,7 +265,7 @@ def build_episode(scn, *, plant=None) -> Episode:
             polish_candidates=p.polish_candidates,
             polish_iterations=p.polish_iterations,
         ),
-        residual=None if p.residual is None else np.asarray(p.residual, float),
+        residual=_residual(scn),
         seed=scn.seed,
     )
     safety = _make_safety(scn, system, gp, plant)
@@ -306,10 +306,14 @@ def build_episode(scn, *, plant=None) -> Episode:
 
         predictor = ReturnCertifier(system, safety, scn.unsafe, scn.safe, tau=scn.h / 4,
                                     t_max=scn.h, coordinates="identity",
-                                    residual=None if scn.planner.residual is None
-                                    else np.asarray(scn.planner.residual, float))
+                                    residual=_residual(scn))
     return Episode(scn, system, plant, gp, planner, controller, info, domain,
                    _table_cells(domain, g.cells), certifier, predictor)
+
+
+def _residual(scn) -> np.ndarray | None:
+    """The scenario's model-error bound as an array, or None."""
+    return None if scn.planner.residual is None else np.asarray(scn.planner.residual, float)
 
 
 def _certification(scn, system, safety, gp, domain, planner):
@@ -321,11 +325,9 @@ def _certification(scn, system, safety, gp, domain, planner):
     cfg = scn.safety
     if not cfg.certify:
         return None, None, None
-    residual = None if scn.planner.residual is None else np.asarray(scn.planner.residual, float)
-    certifier = ReturnCertifier(system, safety, scn.unsafe, scn.safe, residual=residual,
+    certifier = ReturnCertifier(system, safety, scn.unsafe, scn.safe, residual=_residual(scn),
                                 tau=cfg.tau, t_max=cfg.t_max)
-    bound = TabulatedBound.from_bound(gp, domain, _table_cells(domain, scn.gp.cells)) \
-        if scn.gp.bound != "reference" else gp
+    bound = _gp_bound(scn, gp, domain, _table_cells(domain, scn.gp.cells))
     x0 = np.asarray(scn.x0, float)
     start = certifier.certify(bound, x0[None], x0[None])[0]
     terminal = None
@@ -397,12 +399,17 @@ def _scene_path(plant) -> str | None:
     return str(model_path(scene))
 
 
-def _bound_for(ep: Episode):
-    """The disturbance bound the planner uses this step: cell tables of the certified GP
+def _gp_bound(scn, gp, domain: Box, cells):
+    """The disturbance bound of a scenario's learner: cell tables of the certified GP
     bound (compiled rollout), or the GP itself in reference mode (the paper's sampling)."""
-    if ep.scenario.gp.bound == "reference":
-        return ep.gp
-    return TabulatedBound.from_bound(ep.gp, ep.domain, ep.cells)
+    if scn.gp.bound == "reference":
+        return gp
+    return TabulatedBound.from_bound(gp, domain, cells)
+
+
+def _bound_for(ep: Episode):
+    """The disturbance bound the planner uses this step (:func:`_gp_bound`)."""
+    return _gp_bound(ep.scenario, ep.gp, ep.domain, ep.cells)
 
 
 def _snapshot(ep: Episode, tube_lo, tube_hi, bound) -> GPSnapshot:
