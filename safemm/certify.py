@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safemm.box import Box, as_vector
-from safemm.interval import DUAL_OPS, NUMPY_OPS, imul, variables
+from safemm.interval import DUAL_OPS, NUMPY_OPS, affine_variables, imul, variables
 from safemm.reach import DisturbanceBound, intersects_any
 
 __all__ = ["ReturnCertificate", "ReturnCertifier", "certify_return"]
@@ -63,8 +63,12 @@ FACE_SPLITS = 3
 """Parts each face of a candidate invariant box is cut into, per coordinate."""
 PAD = 1e-9
 """Relative pad on every slope (floating-point rounding is not directed)."""
-INVARIANT_SCALES = tuple(float(s) for s in 8.0 * 0.85 ** np.arange(14))
-"""Multiples of the linear estimate of the invariant box tried, largest first."""
+INVARIANT_SCALES = tuple(float(s) for s in 8.0 * 0.85 ** np.arange(14) if s >= 1.0)
+"""Multiples of the smallest certified invariant box tried, largest first."""
+INVARIANT_SLACK = 0.05
+"""Share of the largest row's ``d`` added to every row in the invariant box's fixed-point
+iteration (``ReturnCertifier.invariant_box``), so that rows without a disturbance of their
+own keep a strict margin."""
 
 
 @dataclass(frozen=True)
@@ -282,6 +286,22 @@ class ReturnCertifier:
         self._last_range = (np.stack([o.lo for o in out], 1), np.stack([o.hi for o in out], 1))
         return (glo[:, :, :n], ghi[:, :, :n]), (glo[:, :, n:], ghi[:, :, n:])
 
+    def _jac_z(self, zlo, zhi, wlo, whi):
+        """Interval Jacobians of the closed loop ``F(x_e + V z, w)`` with respect to ``z``
+        and ``w`` over boxes ``[zlo, zhi]`` x ``[wlo, whi]``: ``((Jz_lo, Jz_hi), (Jw_lo,
+        Jw_hi))``, with the value ranges in ``self._last_range``. Evaluated with centred
+        variables (:func:`~safemm.interval.affine_variables`), so the law's inputs keep
+        their correlation across the box in ``z`` instead of being bounded over the
+        box's hull in ``x`` (where the roll law's range would reach its soft clip and
+        its slope interval would drop to 0)."""
+        n = zlo.shape[1]
+        xs, ws = affine_variables(zlo, zhi, self.x_e, self.V, wlo, whi)
+        out = self.safety.closed_loop(xs, ws, DUAL_OPS)
+        glo = np.stack([o.glo for o in out], axis=1)
+        ghi = np.stack([o.ghi for o in out], axis=1)
+        self._last_range = (np.stack([o.lo for o in out], 1), np.stack([o.hi for o in out], 1))
+        return (glo[:, :, :n], ghi[:, :, :n]), (glo[:, :, n:], ghi[:, :, n:])
+
     def _x_box(self, zlo, zhi):
         c = 0.5 * (zlo + zhi)
         r = 0.5 * (zhi - zlo)
@@ -292,23 +312,19 @@ class ReturnCertifier:
     def _valid(self, zlo, zhi, xlo, xhi) -> np.ndarray:
         """Where the law's closed-loop model holds on the boxes (``z`` and their ``x``
         hulls): ``|theta| < 1.4`` and the law's inputs inside ``U`` (so that the plant
-        applies them unclipped). The input range is the intersection of the natural
-        inclusion over the ``x`` hull and the mean-value form over the ``z`` box."""
+        applies them unclipped). The inputs' ranges come from centred variables over the
+        box in ``z`` (:func:`~safemm.interval.affine_variables`): the natural range over
+        the ``x`` hull intersected with the mean-value form at every operation."""
         th_ok = (xlo[:, 4] > -1.4) & (xhi[:, 4] < 1.4)
         ok = th_ok.copy()
         if th_ok.any():
             i = np.flatnonzero(th_ok)
-            u = self.safety.law(variables(xlo[i], xhi[i]), DUAL_OPS)
-            zc, zr = 0.5 * (zlo[i] + zhi[i]), 0.5 * (zhi[i] - zlo[i])
-            xc = self.x_e + zc @ self.V.T
-            uc = self.safety.law(list(xc.T), NUMPY_OPS)
+            xs, _ = affine_variables(zlo[i], zhi[i], self.x_e, self.V,
+                                     np.zeros((len(i), 0)), np.zeros((len(i), 0)))
+            u = self.safety.law(xs, DUAL_OPS)
             good = np.ones(len(i), bool)
-            for k, (uk, ck) in enumerate(zip(u, uc)):
-                gc, gr = 0.5 * (uk.glo + uk.ghi), 0.5 * (uk.ghi - uk.glo)
-                rad = np.einsum("nj,nj->n", np.abs(gc @ self.V) + gr @ self.Va, zr)
-                lo_k = np.maximum(uk.lo, ck - rad)
-                hi_k = np.minimum(uk.hi, ck + rad)
-                good &= (lo_k >= self.u_lo[k]) & (hi_k <= self.u_hi[k])
+            for k, uk in enumerate(u):
+                good &= (uk.lo >= self.u_lo[k]) & (uk.hi <= self.u_hi[k])
             ok[i] = good
         return ok
 
@@ -326,19 +342,13 @@ class ReturnCertifier:
         valid = self._valid(j_lo, j_hi, xlo, xhi)
         xlo_s = np.where(valid[:, None], xlo, self.x_e)
         xhi_s = np.where(valid[:, None], xhi, self.x_e)
-        (jxl, jxh), (jwl, jwh) = self._jac(xlo_s, xhi_s, wlo, whi)
+        # Jacobian in z from centred variables; the value range |x'| over the box is the
+        # natural range intersected with the mean-value form at every operation
+        (jzl, jzh), (jwl, jwh) = self._jac_z(np.where(valid[:, None], j_lo, 0.0),
+                                             np.where(valid[:, None], j_hi, 0.0), wlo, whi)
         fr_lo, fr_hi = self._last_range
-        jc, jr = 0.5 * (jxl + jxh), 0.5 * (jxh - jxl)
-        # |x'| over the box: natural range intersected with the mean-value form
-        jzc, jzr = 0.5 * (j_lo + j_hi), 0.5 * (j_hi - j_lo)
-        wc0, wr0 = 0.5 * (wlo + whi), 0.5 * (whi - wlo)
-        f_c = self._field(np.where(valid[:, None], self.x_e + jzc @ self.V.T, self.x_e), wc0)
-        f_rad = (np.einsum("nij,nj->ni", np.abs(np.einsum("nik,kj->nij", jc, self.V))
-                           + np.einsum("nik,kj->nij", jr, self.Va), jzr)
-                 + np.einsum("nik,nk->ni", np.abs(0.5 * (jwl + jwh)) + 0.5 * (jwh - jwl), wr0))
-        fr_lo, fr_hi = np.maximum(fr_lo, f_c - f_rad), np.minimum(fr_hi, f_c + f_rad)
-        jgc = np.einsum("ij,njk,kl->nil", self.T, jc, self.V)
-        jgr = np.einsum("ij,njk,kl->nil", self.Ta, jr, self.Va)
+        jgc = np.einsum("ij,njk->nik", self.T, 0.5 * (jzl + jzh))
+        jgr = np.einsum("ij,njk->nik", self.Ta, 0.5 * (jzh - jzl))
         jga = np.abs(jgc) + jgr
         jwc, jwr = 0.5 * (jwl + jwh), 0.5 * (jwh - jwl)
         jgwa = np.abs(np.einsum("ij,njk->nik", self.T, jwc)) + np.einsum("ij,njk->nik", self.Ta, jwr)
@@ -406,52 +416,105 @@ class ReturnCertifier:
         res = np.einsum("nij,nj->ni", mm, v)
         return np.where(ok[:, None], res, np.inf)
 
+    def _box_condition(self, bound, r):
+        """The box embedding's linear bound on ``[-r, r]`` (coordinates ``z``): ``(M, d)``
+        with ``G(z, w) <= M z + d`` on every upper face and ``>= M z - d`` on every lower
+        face, or None where the law's model does not hold on the box.
+
+        By the mean-value theorem around ``(0, w_c)`` over the box (both convex),
+        ``G(z, w) = G(0, w_c) + J_z z + J_w (w - w_c)`` with ``J`` in the box's interval
+        Jacobian (centred variables, :meth:`_jac_z`). On the face ``z_i = r_i`` that gives
+        ``G_i <= M_ii r_i + sum_{j != i} M_ij r_j + d_i`` with ``M_ii = sup J_ii``,
+        ``M_ij = sup |J_ij|`` (the Metzler bound) and ``d_i = |G_i(0, w_c)| + sup |J_w|_i
+        w_r`` plus the law's sample-and-hold error and the model residual, mapped to
+        ``z``. ``M r + d <= 0`` is therefore Nagumo's condition for the whole box."""
+        n = self.system.n
+        zlo, zhi = -r[None], r[None]
+        xlo, xhi = self._x_box(zlo, zhi)
+        if not self._valid(zlo, zhi, xlo, xhi)[0]:
+            return None
+        gi = list(self.system.gp_inputs)
+        wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(xlo[:, gi], xhi[:, gi]))
+        (jzl, jzh), (jwl, jwh) = self._jac_z(zlo, zhi, wlo, whi)
+        fr_lo, fr_hi = self._last_range
+        gc = self.T @ (0.5 * (jzl + jzh))[0]
+        gr = self.Ta @ (0.5 * (jzh - jzl))[0]
+        m = np.where(np.eye(n, dtype=bool), gc + gr, np.abs(gc) + gr)
+        wc, wr = 0.5 * (wlo + whi), 0.5 * (whi - wlo)
+        g0 = self.T @ self._field(self.x_e[None], wc)[0]
+        gw = np.abs(self.T @ (0.5 * (jwl + jwh))[0]) + self.Ta @ (0.5 * (jwh - jwl))[0]
+        res = self._sampling(xlo, xhi, wlo, whi, fr_lo, fr_hi)[0]
+        if self.residual is not None:
+            res = res + self.residual
+        d = np.abs(g0) + gw @ wr[0] + self.Ta @ res
+        return m, d
+
+    def _holds(self, bound, r) -> bool:
+        """Whether ``[-r, r]`` is certified forward invariant: the whole-box condition of
+        :meth:`_box_condition`, or else Nagumo's condition on subdivided faces."""
+        cond = self._box_condition(bound, r)
+        if cond is None:
+            return False
+        m, d = cond
+        g = m @ r + d
+        if np.all(g <= -PAD * (1.0 + np.abs(m) @ r + d)):
+            return True
+        return self._inward(bound, r)
+
     def invariant_box(self, bound) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """A box ``[-r, r]`` (in the coordinates ``z``) that is forward invariant under the
         closed loop for every ``w`` in ``bound``, lies in the safe box and avoids the
         unsafe boxes; ``(r, x_lo, x_hi)`` or None.
 
-        Its shape is the linear estimate ``r* = (-M)^-1 |T J_w| dw`` (``M`` the Metzler
-        part of the linearisation in ``z``, ``dw`` how far the bound lets ``w`` stray from
-        the feed-forward); the largest multiple of ``r*`` among :data:`INVARIANT_SCALES`
-        that passes Nagumo's condition (every face's field points inwards) is taken."""
+        The smallest box is found by a fixed-point iteration on the box embedding's
+        linear bound (:meth:`_box_condition`): ``r <- (-M(r))^-1 (d(r) + s max d(r))``
+        with ``M(r)`` and ``d(r)`` taken over the current box (``s`` =
+        :data:`INVARIANT_SLACK` keeps the condition strict on rows without a
+        disturbance), until ``M(r) r + d(r) <= 0`` holds. Then the largest multiple of
+        it among :data:`INVARIANT_SCALES` that still passes is taken: a larger target
+        for the return tubes. Every box returned passes :meth:`_holds`."""
         for b, cached in self._inv:
             if b is bound:
                 return cached
-        n = self.system.n
-        gi = list(self.system.gp_inputs)
-        we = np.asarray(self.safety.wind_ff, float)
-        jw_x = np.zeros((n, len(we)))
-        _, (jwl, jwh) = self._jac(self.x_e[None], self.x_e[None], we[None], we[None])
-        jw_x = 0.5 * (jwl[0] + jwh[0])
-        minv = -np.linalg.inv(self.metzler)
-        xlo, xhi = self.x_e.copy(), self.x_e.copy()
-        r_star = None
-        for _ in range(4):
-            wlo, whi = (np.asarray(v, float)[0]
-                        for v in bound.box_bounds(xlo[gi][None], xhi[gi][None]))
-            dw = np.maximum(np.abs(wlo - we), np.abs(whi - we))
-            delta = np.abs(self.T @ jw_x) @ dw
-            if self.residual is not None:
-                delta = delta + self.Ta @ self.residual
-            r_star = minv @ (delta + SLACK * np.max(delta) + 1e-9)
-            xlo, xhi = self._x_box(-r_star[None], r_star[None])
-            xlo, xhi = xlo[0], xhi[0]
         out = None
-        for s in INVARIANT_SCALES:
-            zhi = s * r_star
-            xlo, xhi = self._x_box(-zhi[None], zhi[None])
-            xlo, xhi = xlo[0], xhi[0]
-            if not (np.all((xlo >= self.safe.lo) & (xhi <= self.safe.hi))
-                    and not intersects_any(xlo[None], xhi[None], self.unsafe)[0]
-                    and self._valid(-zhi[None], zhi[None], xlo[None], xhi[None])[0]):
-                continue
-            if self._inward(bound, zhi):
-                out = (zhi, xlo, xhi)
-                break
+        r0 = self._smallest_invariant(bound)
+        if r0 is not None:
+            for s in INVARIANT_SCALES:
+                zhi = s * r0
+                xlo, xhi = self._x_box(-zhi[None], zhi[None])
+                xlo, xhi = xlo[0], xhi[0]
+                if not (np.all((xlo >= self.safe.lo) & (xhi <= self.safe.hi))
+                        and not intersects_any(xlo[None], xhi[None], self.unsafe)[0]):
+                    continue
+                if self._holds(bound, zhi):
+                    out = (zhi, xlo, xhi)
+                    break
         # the bound objects are kept with their result so that an id is never reused
         self._inv = [*self._inv[-7:], (bound, out)]
         return out
+
+    def _smallest_invariant(self, bound) -> np.ndarray | None:
+        """The fixed point of :meth:`invariant_box`, or None when the iteration diverges
+        (``M`` not Hurwitz, the box leaving the law's domain, or no convergence)."""
+        n = self.system.n
+        r = np.full(n, 1e-6)
+        for _ in range(80):
+            cond = self._box_condition(bound, r)
+            if cond is None:
+                return None
+            m, d = cond
+            if np.max(np.linalg.eigvals(m).real) >= 0:
+                return None
+            if np.all(m @ r + d <= -PAD * (1.0 + np.abs(m) @ r + d)):
+                return r
+            try:
+                r_new = -np.linalg.solve(m, d + INVARIANT_SLACK * np.max(d) + 1e-12)
+            except np.linalg.LinAlgError:
+                return None
+            if np.any(r_new <= 0) or not np.all(np.isfinite(r_new)):
+                return None
+            r = np.maximum(r_new, r)
+        return None
 
     def _inward(self, bound, r, splits: int = FACE_SPLITS) -> bool:
         """Nagumo's condition on the box ``[-r, r]`` (coordinates ``z``): on every face the
@@ -485,21 +548,23 @@ class ReturnCertifier:
     def _mv_component(self, bound, zlo, zhi, comp):
         """Bounds of ``G_c(z, w) = (T F(x_e + V z, w))_c`` over boxes ``[zlo, zhi]`` (one
         component ``c = comp[k]`` per box) and every ``w`` in the bound: the mean-value
-        form around the box's centre, with the law's sample-and-hold error and the model
-        residual added. Returns ``(lower, upper, valid)``."""
+        form around the box's centre (Jacobian in ``z`` from centred variables), with the
+        law's sample-and-hold error and the model residual added. Returns
+        ``(lower, upper, valid)``."""
         xlo, xhi = self._x_box(zlo, zhi)
         gi = list(self.system.gp_inputs)
         wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(xlo[:, gi], xhi[:, gi]))
         valid = self._valid(zlo, zhi, xlo, xhi)
+        zlo_s = np.where(valid[:, None], zlo, 0.0)
+        zhi_s = np.where(valid[:, None], zhi, 0.0)
         xlo_s = np.where(valid[:, None], xlo, self.x_e)
         xhi_s = np.where(valid[:, None], xhi, self.x_e)
-        (jxl, jxh), (jwl, jwh) = self._jac(xlo_s, xhi_s, wlo, whi)
+        (jzl, jzh), (jwl, jwh) = self._jac_z(zlo_s, zhi_s, wlo, whi)
         fr_lo, fr_hi = self._last_range
         t_c = self.T[comp]  # (M, n)
         ta_c = self.Ta[comp]
-        jc, jr = 0.5 * (jxl + jxh), 0.5 * (jxh - jxl)
-        jg = np.abs(np.einsum("mi,mij,jk->mk", t_c, jc, self.V)) + np.einsum(
-            "mi,mij,jk->mk", ta_c, jr, self.Va)
+        jg = np.abs(np.einsum("mi,mij->mj", t_c, 0.5 * (jzl + jzh))) + np.einsum(
+            "mi,mij->mj", ta_c, 0.5 * (jzh - jzl))
         jwg = np.abs(np.einsum("mi,mik->mk", t_c, 0.5 * (jwl + jwh))) + np.einsum(
             "mi,mik->mk", ta_c, 0.5 * (jwh - jwl))
         zc, zr = 0.5 * (zlo + zhi), 0.5 * (zhi - zlo)

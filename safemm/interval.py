@@ -11,6 +11,15 @@ Soundness: every operation returns an interval that contains the exact range of 
 result over the box, and a derivative interval that contains the exact derivative at
 every point of the box (chain and product rules applied to enclosures). Floating-point
 rounding is not directed; :mod:`safemm.certify` pads its slopes by a relative 1e-9.
+
+Centred values: variables made by :func:`affine_variables` also carry the value at the
+box's centre ``c`` and the variables' radii ``r``. Every operation then intersects its
+natural range with the mean-value form ``f(c) + [f'] (v - c)``, i.e.
+``f(c) +- sum_j max(|glo_j|, |ghi_j|) r_j`` (sound: the gradient interval encloses the
+gradient at every point of the convex box). That keeps correlations that the natural
+range loses: a linear combination of states that are themselves linear in the
+variables gets its exact range, not the sum of its terms' ranges, and a saturation
+downstream sees the tight range (its derivative interval then stays thin).
 """
 
 from __future__ import annotations
@@ -19,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Dual", "NUMPY_OPS", "DUAL_OPS", "imul", "variables"]
+__all__ = ["Dual", "NUMPY_OPS", "DUAL_OPS", "affine_variables", "imul", "variables"]
 
 
 def imul(alo, ahi, blo, bhi):
@@ -32,23 +41,44 @@ def imul(alo, ahi, blo, bhi):
 @dataclass(frozen=True)
 class Dual:
     """Interval value ``[lo, hi]`` (shape ``(N,)``) and interval gradient ``[glo, ghi]``
-    (shape ``(N, V)``, one column per variable)."""
+    (shape ``(N, V)``, one column per variable); optionally the value ``c`` at the
+    variables' centre and their radii ``r`` (``(N, V)``), for the centred ranges of the
+    module docstring."""
 
     lo: np.ndarray
     hi: np.ndarray
     glo: np.ndarray
     ghi: np.ndarray
+    c: np.ndarray | None = None
+    r: np.ndarray | None = None
+
+    def _new(self, lo, hi, glo, ghi, c, o=None) -> Dual:
+        """A result of this operand (and ``o``): its range tightened by the mean-value form
+        when centres are known."""
+        r = self.r if self.r is not None else getattr(o, "r", None)
+        if c is None or r is None or (isinstance(o, Dual) and o.c is None):
+            return Dual(lo, hi, glo, ghi)
+        spread = np.einsum("nj,nj->n", np.maximum(np.abs(glo), np.abs(ghi)), r)
+        # a relative 1e-12 covers the rounding of the centre value
+        pad = 1e-12 * (1.0 + np.abs(c) + spread)
+        lo = np.maximum(lo, c - spread - pad)
+        hi = np.minimum(hi, c + spread + pad)
+        return Dual(lo, hi, glo, ghi, c, r)
 
     # -- arithmetic ---------------------------------------------------------------------
     def __add__(self, o):
         if isinstance(o, Dual):
-            return Dual(self.lo + o.lo, self.hi + o.hi, self.glo + o.glo, self.ghi + o.ghi)
-        return Dual(self.lo + o, self.hi + o, self.glo, self.ghi)
+            c = None if self.c is None or o.c is None else self.c + o.c
+            return self._new(self.lo + o.lo, self.hi + o.hi, self.glo + o.glo,
+                             self.ghi + o.ghi, c, o)
+        return Dual(self.lo + o, self.hi + o, self.glo, self.ghi,
+                    None if self.c is None else self.c + o, self.r)
 
     __radd__ = __add__
 
     def __neg__(self):
-        return Dual(-self.hi, -self.lo, -self.ghi, -self.glo)
+        return Dual(-self.hi, -self.lo, -self.ghi, -self.glo,
+                    None if self.c is None else -self.c, self.r)
 
     def __sub__(self, o):
         return self + (-o)
@@ -62,11 +92,13 @@ class Dual:
             # d(ab) = a db + b da, each factor enclosed over the box
             a1, b1 = imul(self.lo[:, None], self.hi[:, None], o.glo, o.ghi)
             a2, b2 = imul(o.lo[:, None], o.hi[:, None], self.glo, self.ghi)
-            return Dual(lo, hi, a1 + a2, b1 + b2)
-        c = float(o)
-        if c >= 0:
-            return Dual(c * self.lo, c * self.hi, c * self.glo, c * self.ghi)
-        return Dual(c * self.hi, c * self.lo, c * self.ghi, c * self.glo)
+            c = None if self.c is None or o.c is None else self.c * o.c
+            return self._new(lo, hi, a1 + a2, b1 + b2, c, o)
+        k = float(o)
+        c = None if self.c is None else k * self.c
+        if k >= 0:
+            return Dual(k * self.lo, k * self.hi, k * self.glo, k * self.ghi, c, self.r)
+        return Dual(k * self.hi, k * self.lo, k * self.ghi, k * self.glo, c, self.r)
 
     __rmul__ = __mul__
 
@@ -86,13 +118,14 @@ class Dual:
         # d(1/a) = -da / a^2, with 1/a^2 in [lo^2, hi^2] (same sign throughout)
         s_lo, s_hi = np.minimum(lo * lo, hi * hi), np.maximum(lo * lo, hi * hi)
         glo, ghi = imul(-s_hi[:, None], -s_lo[:, None], self.glo, self.ghi)
-        return Dual(lo, hi, glo, ghi)
+        return self._new(lo, hi, glo, ghi, None if self.c is None else 1.0 / self.c)
 
-    def _chain(self, lo, hi, dlo, dhi) -> Dual:
+    def _chain(self, lo, hi, dlo, dhi, point=None) -> Dual:
         """Compose with a scalar function of range ``[lo, hi]`` and derivative range
-        ``[dlo, dhi]`` over this interval."""
+        ``[dlo, dhi]`` over this interval; ``point`` evaluates it at the centre value."""
         glo, ghi = imul(dlo[:, None], dhi[:, None], self.glo, self.ghi)
-        return Dual(lo, hi, glo, ghi)
+        c = None if self.c is None or point is None else point(self.c)
+        return self._new(lo, hi, glo, ghi, c)
 
 
 def _abs_range(lo, hi):
@@ -131,20 +164,19 @@ class _DualOps:
         touches = (a.hi >= -knee) & (a.lo <= knee)
         dhi = np.where(touches, 1.0, np.maximum(s_lo, s_hi))
         dlo = np.minimum(s_lo, s_hi)
-        return a._chain(lo, hi, dlo, dhi)
-
+        return a._chain(lo, hi, dlo, dhi, lambda v: _soft_clip(v, lim, knee))
 
     @staticmethod
     def sin(a: Dual) -> Dual:
         lo, hi = _sin_range(a.lo, a.hi)
         dlo, dhi = _cos_range(a.lo, a.hi)
-        return a._chain(lo, hi, dlo, dhi)
+        return a._chain(lo, hi, dlo, dhi, np.sin)
 
     @staticmethod
     def cos(a: Dual) -> Dual:
         lo, hi = _cos_range(a.lo, a.hi)
         slo, shi = _sin_range(a.lo, a.hi)
-        return a._chain(lo, hi, -shi, -slo)
+        return a._chain(lo, hi, -shi, -slo, np.cos)
 
     @staticmethod
     def tan(a: Dual) -> Dual:
@@ -154,13 +186,13 @@ class _DualOps:
             raise ValueError(f"tan over [{a.lo[i]:g}, {a.hi[i]:g}] leaves (-pi/2, pi/2)")
         lo, hi = np.tan(a.lo), np.tan(a.hi)
         tmin, tmax = _abs_range(lo, hi)
-        return a._chain(lo, hi, 1.0 + tmin * tmin, 1.0 + tmax * tmax)
+        return a._chain(lo, hi, 1.0 + tmin * tmin, 1.0 + tmax * tmax, np.tan)
 
     @staticmethod
     def tanh(a: Dual) -> Dual:
         lo, hi = np.tanh(a.lo), np.tanh(a.hi)
         tmin, tmax = _abs_range(lo, hi)
-        return a._chain(lo, hi, 1.0 - tmax * tmax, 1.0 - tmin * tmin)
+        return a._chain(lo, hi, 1.0 - tmax * tmax, 1.0 - tmin * tmin, np.tanh)
 
     @staticmethod
     def ssat(a: Dual, lo_lim: float, hi_lim: float) -> Dual:
@@ -179,7 +211,7 @@ class _DualOps:
         s_lo, s_hi = slope(a.lo), slope(a.hi)
         dlo = np.minimum(s_lo, s_hi)
         dhi = np.where((a.lo <= 0) & (a.hi >= 0), 1.0, np.maximum(s_lo, s_hi))
-        return a._chain(lo, hi, dlo, dhi)
+        return a._chain(lo, hi, dlo, dhi, lambda v: _NumpyOps.ssat(v, lo_lim, hi_lim))
 
 
 def _soft_clip(v, lim, knee):
@@ -236,3 +268,35 @@ def variables(lo: np.ndarray, hi: np.ndarray) -> list[Dual]:
         g[:, j] = 1.0
         out.append(Dual(lo[:, j], hi[:, j], g, g))
     return out
+
+
+def affine_variables(zlo: np.ndarray, zhi: np.ndarray, base: np.ndarray, v: np.ndarray,
+                     wlo: np.ndarray, whi: np.ndarray) -> tuple[list[Dual], list[Dual]]:
+    """Centred :class:`Dual` variables for states ``x = base + V z`` over boxes
+    ``z in [zlo, zhi]`` (``(N, n)``) and extra variables ``w in [wlo, whi]`` (``(N, p)``).
+
+    The gradients are taken with respect to ``(z, w)``: each ``x_i`` has the exact
+    gradient ``V[i]`` and the exact range ``base_i + V[i] zc +- |V[i]| zr`` (the hull of the
+    parallelotope); every later operation is intersected with its mean-value form
+    (module docstring). Returns ``(x_vars, w_vars)``."""
+    zlo, zhi = np.asarray(zlo, float), np.asarray(zhi, float)
+    wlo, whi = np.asarray(wlo, float), np.asarray(whi, float)
+    v = np.asarray(v, float)
+    n_box, n = zlo.shape
+    p = wlo.shape[1]
+    zc, zr = 0.5 * (zlo + zhi), 0.5 * (zhi - zlo)
+    wc, wr = 0.5 * (wlo + whi), 0.5 * (whi - wlo)
+    rad = np.concatenate([zr, wr], 1)
+    xc = base + zc @ v.T
+    xr = zr @ np.abs(v).T
+    xs = []
+    for i in range(v.shape[0]):
+        g = np.zeros((n_box, n + p))
+        g[:, :n] = v[i]
+        xs.append(Dual(xc[:, i] - xr[:, i], xc[:, i] + xr[:, i], g, g, xc[:, i], rad))
+    ws = []
+    for j in range(p):
+        g = np.zeros((n_box, n + p))
+        g[:, n + j] = 1.0
+        ws.append(Dual(wlo[:, j], whi[:, j], g, g, wc[:, j], rad))
+    return xs, ws

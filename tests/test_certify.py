@@ -9,7 +9,7 @@ from scipy.integrate import solve_ivp
 
 from safemm import Box
 from safemm.certify import ReturnCertifier, certify_return
-from safemm.interval import DUAL_OPS, NUMPY_OPS, variables
+from safemm.interval import DUAL_OPS, NUMPY_OPS, affine_variables, variables
 from safemm.loop import _bound_for, build_episode
 from safemm.reach import IntervalBound, intersects_any
 from safemm.safety import QuadReturn, make_safety
@@ -50,6 +50,47 @@ def test_dual_encloses_values_and_derivatives():
                           float(np.max(fd - o.ghi[:, None, j])))
     assert worst_v <= 1e-12
     assert worst_g <= 1e-5  # finite-difference error only
+
+
+def test_centred_variables_enclose_the_parallelotope_and_are_tighter():
+    """Centred variables over ``x = base + V z`` (:func:`affine_variables`): sampled
+    points of the parallelotope stay inside every output range, finite differences in
+    ``z`` inside the gradient intervals, and the ranges are never wider than the plain
+    variables' over the parallelotope's hull (strictly narrower on a correlated one)."""
+    rng = np.random.default_rng(3)
+    n_box = 200
+    v = rng.normal(size=(3, 3))
+    base = rng.uniform(-0.5, 0.5, size=3)
+    zlo = rng.uniform(-0.6, 0.3, size=(n_box, 3))
+    zhi = zlo + rng.uniform(0, 0.5, size=(n_box, 3))
+    xs, _ = affine_variables(zlo, zhi, base, v, np.zeros((n_box, 0)), np.zeros((n_box, 0)))
+    out = _expr(xs, DUAL_OPS)
+    hull = _expr(variables(np.stack([x.lo for x in xs], 1), np.stack([x.hi for x in xs], 1)),
+                 DUAL_OPS)
+    zs = zlo[:, None] + rng.uniform(size=(n_box, 40, 3)) * (zhi - zlo)[:, None]
+    zs[:, :8] = np.where(rng.uniform(size=(n_box, 8, 3)) < 0.5, zlo[:, None], zhi[:, None])
+
+    def f(z):
+        return np.stack(_expr(list(np.moveaxis(base + z @ v.T, -1, 0)), NUMPY_OPS), -1)
+
+    vals = f(zs)
+    eps = 1e-6
+    for k, o in enumerate(out):
+        assert np.all(vals[..., k] >= o.lo[:, None] - 1e-12)
+        assert np.all(vals[..., k] <= o.hi[:, None] + 1e-12)
+        assert np.all(o.lo >= hull[k].lo - 1e-12) and np.all(o.hi <= hull[k].hi + 1e-12)
+        for j in range(3):
+            d = np.zeros(3)
+            d[j] = eps
+            fd = (f(zs + d)[..., k] - f(zs - d)[..., k]) / (2 * eps)
+            assert np.all(fd >= o.glo[:, None, j] - 1e-5)
+            assert np.all(fd <= o.ghi[:, None, j] + 1e-5)
+    # x0 - x1 with x0 = x1 = z0: exactly 0 with centres, [-2r, 2r] on the hull
+    same = np.array([[1.0, 0, 0], [1.0, 0, 0], [0, 0, 1.0]])
+    xs, _ = affine_variables(zlo, zhi, np.zeros(3), same, np.zeros((n_box, 0)),
+                             np.zeros((n_box, 0)))
+    diff = xs[0] - xs[1]
+    assert np.all(np.abs(diff.lo) <= 1e-9) and np.all(np.abs(diff.hi) <= 1e-9)
 
 
 def test_dual_refuses_a_divisor_holding_zero():
@@ -135,11 +176,13 @@ def _quad_certifier(dw):
     return scn, system, policy, ReturnCertifier(system, policy, scn.unsafe, scn.safe), bound
 
 
-def test_quad_invariant_box_holds_for_sampled_law_and_bang_bang_wind():
-    """Where the certificate claims an invariant box (a narrow band), 200 states of it
+@pytest.mark.parametrize("dw", [0.01, 0.02])
+def test_quad_invariant_box_holds_for_sampled_law_and_bang_bang_wind(dw):
+    """Where the certificate claims an invariant box (a narrow band; 0.02 m/s^2 was
+    refused before the centred variables and the fixed-point shape), 200 states of it
     under the law sampled every millisecond and a bang-bang wind inside the band stay in
     it for 10 s (RK4 at 0.25 ms between samples)."""
-    scn, system, policy, cert, bound = _quad_certifier(0.01)
+    scn, system, policy, cert, bound = _quad_certifier(dw)
     inv = cert.invariant_box(bound)
     assert inv is not None
     r, xlo, xhi = inv
