@@ -350,6 +350,31 @@ _UNARY_TABLE = {
     ca.OP_NOT: (_not_range, _jump_d, 0, None),
 }
 
+_CLOSED_DOMAIN = {
+    ca.OP_SQRT: (0.0, np.inf), ca.OP_ASIN: (-1.0, 1.0), ca.OP_ACOS: (-1.0, 1.0),
+    ca.OP_ACOSH: (1.0, np.inf),
+}
+"""Closed domains: an argument interval that leaves one by no more than the outward
+rounding's slack (:func:`_clip_to_domain`) is clipped to it."""
+
+DOMAIN_SLACK_ULPS = 16
+"""An argument interval may leave a closed domain ``[a, b]`` by this many ulps of the
+bound (``sqrt(1 + x^2 - 1)``-like arguments whose lower end only the outward rounding
+moved below the bound) and is then clipped to it: the inclusion bounds the function over
+the points where it is defined. Farther out it is a :class:`DomainError`."""
+
+
+def _clip_to_domain(lo, hi, d_lo, d_hi):
+    """Clip ``[lo, hi]`` to ``[d_lo, d_hi]`` where it leaves it by no more than the slack;
+    intervals farther out are left for the domain check to reject."""
+    tiny = np.finfo(float).tiny
+    s_lo = DOMAIN_SLACK_ULPS * np.spacing(max(abs(d_lo), tiny)) if np.isfinite(d_lo) else 0.0
+    s_hi = DOMAIN_SLACK_ULPS * np.spacing(max(abs(d_hi), tiny)) if np.isfinite(d_hi) else 0.0
+    lo = np.where((lo < d_lo) & (lo >= d_lo - s_lo), d_lo, lo)
+    hi = np.where((hi > d_hi) & (hi <= d_hi + s_hi), d_hi, hi)
+    return lo, hi
+
+
 _CLIP = {
     ca.OP_SIN: (-1.0, 1.0), ca.OP_COS: (-1.0, 1.0), ca.OP_TANH: (-1.0, 1.0),
     ca.OP_ERF: (-1.0, 1.0), ca.OP_ATAN: (-_HALF_PI, _HALF_PI), ca.OP_ASIN: (-_HALF_PI, _HALF_PI),
@@ -447,6 +472,8 @@ class _Evaluator:
 
     def _unary(self, ins, a: _Interval, grad, n_box, n_var) -> _Interval:
         rng, drng, ulps, dom = _UNARY_TABLE[ins.op]
+        if ins.op in _CLOSED_DOMAIN:
+            a = _Interval(*_clip_to_domain(a.lo, a.hi, *_CLOSED_DOMAIN[ins.op]), a.glo, a.ghi)
         if dom is not None:
             with np.errstate(all="ignore"):
                 bad = dom[0](a.lo, a.hi)
@@ -619,6 +646,8 @@ def _pow_range(lo, hi, p, fail):
                 amin, amax = _abs_range(lo, hi)
                 return (amin**k, amax**k) if k > 0 else (amax**k, amin**k)
             return (lo**k, hi**k) if k > 0 else (hi**k, lo**k)
+    if p > 0:
+        lo, hi = _clip_to_domain(lo, hi, 0.0, np.inf)
     bad = lo < 0 if p > 0 else lo <= 0
     if np.any(bad):
         fail(f"x**{p:g} of an interval reaching below 0" if p > 0
@@ -753,8 +782,10 @@ class DeclaredSystem:
 
     # -- tracing --------------------------------------------------------------------------
     def _trace(self) -> None:
-        n, m, p = self.n, self.m, self.p
-        xs, us, ws = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("w", p)
+        n, p = self.n, self.p
+        # one symbol per component, named as declared (the names appear in messages)
+        xs, us, ws = (ca.vertcat(*[ca.SX.sym(s) for s in names]) if names else ca.SX(0, 1)
+                      for names in (self.state_names, self.input_names, self.disturbance_names))
         if not callable(self.dynamics):
             raise TypeError(f"{self.name}: dynamics must be callable f(x, u, w)")
         try:
@@ -762,7 +793,8 @@ class DeclaredSystem:
         except (TypeError, RuntimeError, NotImplementedError) as e:
             raise ValueError(
                 f"{self.name}: tracing f(x, u, w) with casadi symbols failed ({e}); write f "
-                "with casadi operations (ca.sin, ca.fmin, ...), not numpy or math"
+                "with casadi operations (ca.sin, ca.fmin, ca.if_else, ...), not Python "
+                "branches on symbols, math or numpy"
             ) from e
         if isinstance(out, ca.SX):
             expr = out
@@ -905,7 +937,8 @@ class DeclaredSystem:
         shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1], w.shape[:-1])
         cols = []
         for a in (x, u, w):
-            a = np.broadcast_to(a, shape + a.shape[-1:]).reshape(-1, a.shape[-1])
+            a = np.broadcast_to(a, shape + a.shape[-1:]).reshape(
+                int(np.prod(shape, dtype=int)), a.shape[-1])
             cols.append([a[:, j] for j in range(a.shape[-1])])
         return cols, shape
 

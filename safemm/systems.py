@@ -49,8 +49,12 @@ class System(Protocol):
     input_box : Box
         The input constraint set ``U = [u_lo, u_hi]``.
     diagonal_free : bool
-        True when no ``d_i`` depends on ``x_i`` or ``x_hat_i``, directly or through ``w``.
-        The certified integrator of :mod:`safemm.reach` requires it.
+        True when the decomposition's corners bound ``f`` over the whole box:
+        ``d(lo, u, w_lo, hi, w_hi) <= f(x, u, w) <= d(hi, u, w_hi, lo, w_lo)`` for every
+        ``x`` in ``[lo, hi]`` and ``w`` in ``[w_lo, w_hi]``. It holds when no ``d_i``
+        depends on ``x_i`` or ``x_hat_i``, directly or through ``w`` (the built-ins), and
+        for the full-box inclusions of :mod:`safemm.declare` (whose ``f_i`` may depend on
+        ``x_i``). The certified integrator of :mod:`safemm.reach` requires it.
     """
 
     name: str
