@@ -101,20 +101,20 @@ def test_codec_nonfinite_and_errors():
 # -- rerun ---------------------------------------------------------------------------------
 
 
-def test_boxes_are_drawn_with_up_up():
-    # rerun 2-D views are y-down: the second coordinate is negated, so the box [0,1]x[2,3]
-    # occupies y in [-3, -2] and its min corner is (0, -3).
+def test_boxes_keep_their_true_signs():
+    # no negated data: the box [0,1]x[2,3] is logged as it is; "up" comes from the root's
+    # mirror (FLIP), not from the values that hover and the dataframe show
     mins, sizes = _boxes(np.array([[0.0, 2.0, 9.0]]), np.array([[1.0, 3.0, 9.5]]), [0, 1])
-    assert np.allclose(mins, [[0.0, -3.0]]) and np.allclose(sizes, [[1.0, 1.0]])
+    assert np.allclose(mins, [[0.0, 2.0]]) and np.allclose(sizes, [[1.0, 1.0]])
     ext = Box([-5, -5], [5, 5])
     mins, sizes = _boxes(np.array([[-np.inf, 1.0]]), np.array([[np.inf, 2.0]]), [0, 1], ext)
-    assert np.allclose(mins, [[-5.0, -2.0]]) and np.allclose(sizes, [[10.0, 1.0]])
+    assert np.allclose(mins, [[-5.0, 1.0]]) and np.allclose(sizes, [[10.0, 1.0]])
 
 
 def test_boxes_keep_finite_corners_beyond_the_extent():
     ext = Box([-5, -5], [5, 5])
     mins, sizes = _boxes(np.array([[-8.0, 1.0]]), np.array([[np.inf, 7.0]]), [0, 1], ext)
-    assert np.allclose(mins, [[-8.0, -7.0]]) and np.allclose(sizes, [[13.0, 6.0]])
+    assert np.allclose(mins, [[-8.0, 1.0]]) and np.allclose(sizes, [[13.0, 6.0]])
 
 
 def test_diverged_tube_is_logged_in_strict_mode(tmp_path):
@@ -165,8 +165,10 @@ def test_rrd_verifies_and_holds_the_scene_gp_and_series(tmp_path, system):
         assert ents[f"series/state/{name}"]["rows"] >= 2 * steps  # x at k and x_next at k+1
     for name in info.input_names:
         assert "Scalars:scalars" in ents[f"series/input/{name}"]["columns"]
-    for name in ("mode", "solve_time_s", "contained", "gp_size"):
+    for name in ("mode", "contained", "gp_size", "cost"):
         assert ents[f"series/telemetry/{name}"]["rows"] >= steps
+    for name in ("solve_ms", "step_ms", "h_half_ms", "h_ms"):
+        assert ents[f"series/timing/{name}"]["rows"] >= steps
     assert ents["camera"]["rows"] == steps and "EncodedImage:blob" in ents["camera"]["columns"]
     assert "TextLog:text" in ents["log/mode"]["columns"] and "TextLog:text" in ents["log/events"]["columns"]
     if system == "quadrotor":
@@ -177,7 +179,9 @@ def test_rrd_verifies_and_holds_the_scene_gp_and_series(tmp_path, system):
             assert "Boxes2D:half_sizes" in ents[f"gp/{g}/bounds"]["columns"]
     else:
         for part in ("mean", "sd", "truth"):
-            assert ents[f"gp/{part}/image"]["rows"] == steps + 1
+            # one image per snapshot, plus the static pixel scale (a grid cell in metres)
+            assert ents[f"gp/{part}/image"]["rows"] == steps + 2
+            assert "Transform3D:scale" in ents[f"gp/{part}/image"]["columns"]
             assert "Points2D:positions" in ents[f"gp/{part}/obs"]["columns"]
 
 

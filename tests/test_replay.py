@@ -52,7 +52,8 @@ def test_replay_draws_what_the_live_run_drew(tmp_path, system):
         assert a[ent]["columns"] == b[ent]["columns"], ent
     assert b["scene/tube"]["rows"] == steps and "Boxes2D:half_sizes" in b["scene/unsafe"]["columns"]
     band = f"gp/{info.disturbance_names[0]}/band" if system == "quadrotor" else "gp/sd/image"
-    assert b[band]["rows"] == steps + 1
+    # one row per snapshot (the car's field images also have their static pixel scale)
+    assert b[band]["rows"] == steps + 1 + (system == "car")
     assert b["camera"]["rows"] == steps
 
 

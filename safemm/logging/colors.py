@@ -36,10 +36,11 @@ is always the explore plan, never a GP curve; orange is always the fallback.
     The true unknown function (known in simulation only).
 ``obs``
     The GP's observations.
-``ref``
-    Reference lines in plots (``h / 2`` and ``h`` on the planning time).
-``axis``
-    Axes, ticks and grid labels drawn in the 2-D views.
+``ref``, ``ref_strong``
+    Reference lines in the time series (dark background): ``h / 2`` and ``h`` on the
+    planning time.
+``axis``, ``grid``
+    Axes and ticks, and the light grid lines, drawn in the 2-D views (white background).
 """
 
 from __future__ import annotations
@@ -64,7 +65,9 @@ PALETTE: dict[str, RGB] = {
     "truth": (220, 60, 150),
     "obs": (0, 0, 0),
     "ref": (150, 150, 150),
+    "ref_strong": (235, 235, 235),
     "axis": (90, 90, 90),
+    "grid": (225, 225, 225),
 }
 """The scheme: one RGB per meaning (see the module docstring)."""
 
