@@ -437,6 +437,10 @@ class GPLearner:
     n_seen_, n_skipped_, n_dropped_ : int
         Observations passed to :meth:`fit` and :meth:`update` since the last fit, those
         the data rule skipped, and those it dropped to stay within ``max_obs``.
+    revision_ : int
+        Incremented on every change of the posterior (a fit, an accepted observation, a
+        drop); unchanged when the data rule skips an observation, so that a caller may
+        keep tables built from the previous posterior (:func:`safemm.loop.run_scenario`).
     Z_ : ndarray, shape (N, q)
         Inputs of the kept observations (a read-only view).
     W_ : ndarray, shape (N, p)
@@ -962,6 +966,7 @@ class GPLearner:
         if not self.fit_hyperparameters:
             self._gpr = None
         self.n_obs_ = int(n)
+        self.revision_ = getattr(self, "revision_", 0) + 1
         self.rkhs_norm_ = np.sqrt(np.maximum(norm2, 0.0))
         self._build_envelope(self._gmean, np.sqrt(np.maximum(self._gvar, 0.0))[:, None])
 

@@ -534,6 +534,7 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
             return gp.predict(z)[1]
 
         k = 0
+        revision = gp.revision_
         while not reached and k < limit:
             t_step = time.perf_counter()
             dec = ctl.step(x, bound, sd_fn)
@@ -555,7 +556,10 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
             # the GP on its plotting grid, only when somebody draws it
             snap = _snapshot(ep, rec.tube_lo, rec.tube_hi, bound) if loggers else None
             t_bound = time.perf_counter()
-            bound = _bound_for(ep)  # the GP was updated in _execute
+            if gp.revision_ != revision:
+                # the GP changed in _execute; a skipped observation leaves the tables valid
+                bound = _bound_for(ep)
+                revision = gp.revision_
             rec = dataclasses.replace(rec, bound_time_s=time.perf_counter() - t_bound)
             records.append(rec)
             for lg in loggers:

@@ -519,12 +519,14 @@ def test_skip_rule_keeps_only_informative_observations():
     m, s = gp.predict(probe)
     assert s[0, 0] < 0.1  # denser than the noise: the GP predicts g(2.5) within it
     before = gp.box_bounds([2.0], [3.0])
+    rev = gp.revision_
     gp.update([2.5], m[0] + 0.1)  # within beta sqrt(sd^2 + sn^2) of the mean: skipped
     assert gp.n_obs_ == 40 and gp.n_skipped_ == 1 and gp.n_seen_ == 41
+    assert gp.revision_ == rev  # the posterior did not change: tables built on it stay valid
     np.testing.assert_array_equal(gp.box_bounds([2.0], [3.0]), before)
     np.testing.assert_array_equal(gp.predict(probe)[0], m)
     gp.update([2.5], m[0] + 1.0)  # a surprise: kept
-    assert gp.n_obs_ == 41
+    assert gp.n_obs_ == 41 and gp.revision_ == rev + 1
     far = gp.predict([[11.0]])
     gp.update([11.0], far[0][0])  # predicted exactly, but uncertain there: kept
     assert gp.n_obs_ == 42 and gp.n_skipped_ == 1

@@ -177,3 +177,25 @@ def test_explore_plans_end_in_the_terminal_box_when_one_is_given():
         assert term.contains(Box(r.tube_lo[-1], r.tube_hi[-1]))
     with pytest.raises(ValueError, match="terminal"):
         dataclasses.replace(scn, terminal=Box([-9.0] * 6, [9.0] * 6))
+
+
+def test_the_bound_is_rebuilt_exactly_when_the_gp_changes(monkeypatch):
+    """The tables of the GP bound are rebuilt after an accepted observation and reused
+    after a skipped one (``GPLearner.revision_``); a stale table would be unsound."""
+    import safemm.loop as loop_mod
+
+    scn = load_scenario("quad_paper")
+    built = []
+    real = loop_mod._bound_for
+
+    def counting(ep):
+        built.append(ep.gp.revision_)
+        return real(ep)
+
+    monkeypatch.setattr(loop_mod, "_bound_for", counting)
+    sizes = []
+    s = run_scenario(scn, steps=25, progress=False, on_step=lambda rec: sizes.append(rec.gp_size))
+    # one build before the loop, then one per change of the posterior, never a repeat
+    assert built == sorted(set(built))
+    changes = sum(a != b for a, b in zip([sizes[0], *sizes], sizes))  # kept-count changes
+    assert changes + 1 <= len(built) < 1 + s["steps"]  # some steps skipped, none missed
