@@ -66,8 +66,18 @@ import numpy as np
 from scipy.special import erf as _np_erf
 
 from safemm.box import Box
+from safemm.systems import CarParams, QuadParams
 
-__all__ = ["DeclaredSystem", "declare", "SUPPORTED_OPS", "INCLUSIONS", "LIBM_ULPS"]
+__all__ = [
+    "DeclaredSystem",
+    "DomainError",
+    "declare",
+    "declare_car",
+    "declare_quadrotor",
+    "SUPPORTED_OPS",
+    "INCLUSIONS",
+    "LIBM_ULPS",
+]
 
 LIBM_ULPS = 4
 """Outward widening, in ulps per endpoint, after a library function (exp, log, sin, cos,
@@ -727,6 +737,9 @@ class DeclaredSystem:
     """The traced graph, ``casadi.Function(name, [x, u, w], [f])``."""
     _tape: tuple[_Instr, ...] = field(init=False, repr=False)
     _eval: _Evaluator = field(init=False, repr=False)
+    _memo: list = field(init=False, repr=False)
+    """The last box :meth:`d` bounded and its inclusion (the embedding of eq. (10) asks
+    for both corners of the same box in two calls)."""
 
     def __post_init__(self) -> None:
         for what in ("state", "input", "disturbance"):
@@ -778,6 +791,7 @@ class DeclaredSystem:
         object.__setattr__(self, "unknown_inputs", feeds)
         object.__setattr__(self, "gp_inputs", tuple(sorted(gp)))
         object.__setattr__(self, "diagonal_free", True)
+        object.__setattr__(self, "_memo", [])
         self._trace()
 
     # -- tracing --------------------------------------------------------------------------
@@ -1062,8 +1076,14 @@ class DeclaredSystem:
         """
         x, xh = np.asarray(x, float), np.asarray(xh, float)
         w, wh = np.asarray(w, float), np.asarray(wh, float)
-        lo, hi = self.inclusion(np.minimum(x, xh), np.maximum(x, xh), u,
-                                np.minimum(w, wh), np.maximum(w, wh))
+        key = (np.minimum(x, xh), np.maximum(x, xh), np.asarray(u, float),
+               np.minimum(w, wh), np.maximum(w, wh))
+        memo = self._memo
+        if memo and all(a.shape == b.shape and np.array_equal(a, b) for a, b in zip(memo[0], key)):
+            lo, hi = memo[1]
+        else:
+            lo, hi = self.inclusion(*key)
+            memo[:] = [tuple(np.array(a, copy=True) for a in key), (lo, hi)]
         x_le, x_ge = np.all(x <= xh, axis=-1), np.all(xh <= x, axis=-1)
         if not np.all(x_le | x_ge):
             idx = tuple(int(i) for i in np.argwhere(~(x_le | x_ge))[0])
@@ -1138,4 +1158,41 @@ def declare(
         input_box=box,
         dynamics=f,
         inclusion_mode=inclusion,
+    )
+
+
+def declare_car(params: CarParams | None = None) -> DeclaredSystem:
+    """The kinematic bicycle of eqs. (13)-(15) declared (same names, units, ``U`` and
+    unknown function as :class:`safemm.systems.KinematicBicycle`; its inclusion is the
+    decomposition of eq. (16) at the corners, up to the outward rounding)."""
+    p = params or CarParams()
+
+    def f(x, u, w):
+        beta = ca.atan(p.l_r / (p.l_f + p.l_r) * ca.tan(u[1]))  # eq. (14)
+        return [x[3] * ca.cos(x[2] + beta), x[3] * ca.sin(x[2] + beta),
+                x[3] / p.l_r * ca.sin(beta), (1 - w[0]) * u[0]]  # eqs. (13), (15)
+
+    return declare(
+        "car",
+        states={"X": "m", "Y": "m", "psi": "rad", "v": "m/s"},
+        inputs={"a": "m/s^2", "delta": "rad"},
+        unknowns={"g": ("1", ("X", "Y"))},
+        input_box=([-p.a_max, -p.delta_max], [p.a_max, p.delta_max]),
+        f=f,
+    )
+
+
+def declare_quadrotor(params: QuadParams | None = None) -> DeclaredSystem:
+    """The planar quadrotor of eq. (23) declared (as
+    :class:`safemm.systems.PlanarQuadrotor`; its inclusion is eq. (24) at the corners, up
+    to the outward rounding)."""
+    p = params or QuadParams()
+    return declare(
+        "quadrotor",
+        states={"y": "m", "vy": "m/s", "z": "m", "vz": "m/s", "theta": "rad", "omega": "rad/s"},
+        inputs={"u1": "m/s^2", "u2": "rad/s^2"},
+        unknowns={"g1": ("m/s^2", ("z",)), "g2": ("m/s^2", ("z",))},
+        input_box=([-p.u1_max, -p.u2_max], [p.u1_max, p.u2_max]),
+        f=lambda x, u, w: [x[1], -u[0] * ca.sin(x[4]) + w[0], x[3],
+                           u[0] * ca.cos(x[4]) - p.a_g + w[1], x[5], u[1]],  # eq. (23)
     )

@@ -7,44 +7,13 @@ import numpy as np
 import pytest
 
 from safemm import Box
-from safemm.declare import DeclaredSystem, DomainError, declare
+from safemm.declare import DeclaredSystem, DomainError, declare, declare_car, declare_quadrotor
 from safemm.reach import reach_tube
 from safemm.systems import KinematicBicycle, PlanarQuadrotor
 from tests._mc import TOL, SineBand, simulate, start_points, tube_violation
 
 CAR = KinematicBicycle()
 QUAD = PlanarQuadrotor()
-
-
-def declared_car(system=CAR):
-    p = system.params
-
-    def f(x, u, w):
-        beta = ca.atan(p.l_r / (p.l_f + p.l_r) * ca.tan(u[1]))
-        return [x[3] * ca.cos(x[2] + beta), x[3] * ca.sin(x[2] + beta),
-                x[3] / p.l_r * ca.sin(beta), (1 - w[0]) * u[0]]
-
-    return declare(
-        "car_declared",
-        states=dict(zip(system.state_names, system.state_units)),
-        inputs=dict(zip(system.input_names, system.input_units)),
-        unknowns={"g": ("1", ("X", "Y"))},
-        input_box=system.input_box,
-        f=f,
-    )
-
-
-def declared_quad(system=QUAD):
-    a_g = system.params.a_g
-    return declare(
-        "quad_declared",
-        states=dict(zip(system.state_names, system.state_units)),
-        inputs=dict(zip(system.input_names, system.input_units)),
-        unknowns={"g1": ("m/s^2", ("z",)), "g2": ("m/s^2", ("z",))},
-        input_box=system.input_box,
-        f=lambda x, u, w: [x[1], -u[0] * ca.sin(x[4]) + w[0], x[3],
-                           u[0] * ca.cos(x[4]) - a_g + w[1], x[5], u[1]],
-    )
 
 
 def drag_boat():
@@ -112,11 +81,13 @@ def brute_force_violation(system, rng, n_boxes, k, mode):
 # ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("make,hand", [(declared_car, CAR), (declared_quad, QUAD)])
+@pytest.mark.parametrize("make,hand", [(declare_car, CAR), (declare_quadrotor, QUAD)])
 def test_builtins_redeclared_match_hand_derived(make, hand):
     system = make()
     assert isinstance(system, DeclaredSystem)
-    assert system.gp_inputs == hand.gp_inputs
+    for key in ("name", "state_names", "state_units", "input_names", "input_units",
+                "disturbance_names", "gp_inputs", "input_box", "n", "m", "p"):
+        assert getattr(system, key) == getattr(hand, key), key
     assert not any(system.self_dependent)
     assert all(system.single_use)
     rng = np.random.default_rng(1)
@@ -139,7 +110,7 @@ def test_builtins_redeclared_match_hand_derived(make, hand):
     assert worst <= 0.0
 
 
-@pytest.mark.parametrize("make,hand", [(declared_car, CAR), (declared_quad, QUAD)])
+@pytest.mark.parametrize("make,hand", [(declare_car, CAR), (declare_quadrotor, QUAD)])
 def test_builtin_tubes_match_hand_derived(make, hand):
     system = make()
     band = SineBand([0.15] * hand.p, [0.0] * hand.p, 0.05, hand.gp_inputs)
