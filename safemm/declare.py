@@ -57,16 +57,19 @@ corners, so nothing is lost there.
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 from scipy.special import erf as _np_erf
 
 from safemm.box import Box
-from safemm.systems import CarParams, QuadParams
+from safemm.systems import CarParams, QuadParams, System
 
 __all__ = [
     "DeclaredSystem",
@@ -74,6 +77,7 @@ __all__ = [
     "declare",
     "declare_car",
     "declare_quadrotor",
+    "load_system",
     "SUPPORTED_OPS",
     "INCLUSIONS",
     "LIBM_ULPS",
@@ -713,6 +717,9 @@ class DeclaredSystem:
     """``f(x, u, w) -> sequence of n expressions``: the vector field (state units per
     second), written with casadi operations on the ``SX`` column vectors ``x`` (n),
     ``u`` (m), ``w`` (p)."""
+    params: object = None
+    """Parameters of the user's choosing, kept for code that reads them (the built-in
+    safety controllers read ``params`` of the car and quadrotor); not used here."""
     inclusion_mode: str = "auto"
     """Box inclusion used by :meth:`d`: ``"natural"`` (the interval extension of the
     graph), ``"centred"`` (mean-value form), ``"both"`` (their intersection) or
@@ -737,6 +744,10 @@ class DeclaredSystem:
     """The traced graph, ``casadi.Function(name, [x, u, w], [f])``."""
     _tape: tuple[_Instr, ...] = field(init=False, repr=False)
     _eval: _Evaluator = field(init=False, repr=False)
+    affine_in_w: bool = field(init=False)
+    """Whether ``f`` is affine in the unknown functions, ``f = f0(x, u) + G(x, u) w``
+    (then :meth:`unknown_from_derivative` recovers ``w`` from a measured ``x'``)."""
+    _split: ca.Function | None = field(init=False, repr=False)
     _memo: list = field(init=False, repr=False)
     """The last box :meth:`d` bounded and its inclusion (the embedding of eq. (10) asks
     for both corners of the same box in two calls)."""
@@ -853,6 +864,14 @@ class DeclaredSystem:
         through_w = (dw.astype(int) @ feeds.astype(int)) > 0 if p else np.zeros((n, n), bool)
         own = tuple(bool(dx[i, i] or through_w[i, i]) for i in range(n))
         object.__setattr__(self, "self_dependent", own)
+        gain = ca.jacobian(expr, ws)
+        affine = p > 0 and not ca.depends_on(gain, ws)
+        object.__setattr__(self, "affine_in_w", bool(affine))
+        split = None
+        if affine:
+            f0 = ca.substitute(expr, ws, ca.DM.zeros(p))
+            split = ca.Function(f"{self.name}_affine", [xs, us], [f0, ca.densify(gain)])
+        object.__setattr__(self, "_split", split)
         object.__setattr__(self, "single_use", self._single_use(tape, n))
 
     def _compile(self, fun: ca.Function, xs, us, ws):
@@ -977,6 +996,80 @@ class DeclaredSystem:
         n_pts = int(np.prod(shape)) if shape else 1
         res = np.stack([np.broadcast_to(np.asarray(o, float), (n_pts,)) for o in out], axis=-1)
         return res.reshape(shape + (self.n,))
+
+    def field(self, x, u, w, ops):
+        """``f`` on sequences of numbers, arrays or :class:`~safemm.interval.Dual` (the
+        form :mod:`safemm.certify` evaluates a closed loop with): the tape run with the
+        values' own arithmetic and ``ops``'s elementary functions
+        (:data:`~safemm.interval.NUMPY_OPS`, :data:`~safemm.interval.DUAL_OPS`).
+
+        Raises
+        ------
+        ValueError
+            When the graph uses a function ``ops`` does not provide.
+        """
+        src = (list(x), list(u), list(w))
+        reg: list = [None] * self._eval.n_work
+        out: list = [None] * self.n
+        arith = {
+            ca.OP_ASSIGN: lambda a: a, ca.OP_NEG: lambda a: -a, ca.OP_TWICE: lambda a: 2.0 * a,
+            ca.OP_SQ: lambda a: a * a, ca.OP_INV: lambda a: 1.0 / a,
+            ca.OP_ADD: lambda a, b: a + b, ca.OP_SUB: lambda a, b: a - b,
+            ca.OP_MUL: lambda a, b: a * b, ca.OP_DIV: lambda a, b: a / b,
+        }
+        for ins in self._tape:
+            if ins.op == ca.OP_INPUT:
+                reg[ins.out] = src[ins.args[0]][ins.args[1]]
+            elif ins.op == ca.OP_CONST:
+                reg[ins.out] = ins.const
+            elif ins.op == ca.OP_OUTPUT:
+                out[ins.args[1]] = reg[ins.args[0]]
+            elif ins.op in arith:
+                reg[ins.out] = arith[ins.op](*(reg[i] for i in ins.args))
+            else:
+                fn = getattr(ops, _OP_NAMES[ins.op][3:].lower(), None)
+                if fn is None or len(ins.args) != 1:
+                    raise ValueError(
+                        f"{self.name}: field() has no {_OP_NAMES[ins.op][3:].lower()} in "
+                        f"{type(ops).__name__} (used by {ins.text!r})"
+                    )
+                reg[ins.out] = fn(reg[ins.args[0]])
+        return out
+
+    def unknown_from_derivative(self, x, u, xdot, min_gain: float = 1e-6):
+        """Recover ``w`` from a measured state derivative: the least-squares solution of
+        ``G(x, u) w = x' - f0(x, u)`` for ``f`` affine in ``w``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+        u : ndarray, shape (m,)
+        xdot : ndarray, shape (n,)
+        min_gain : float
+            Smallest singular value of ``G`` for ``w`` to count as observed (units of
+            ``x'`` per unit of ``w``); below it (the car at ``a = 0``) returns None.
+
+        Returns
+        -------
+        w : ndarray, shape (p,) or None
+
+        Raises
+        ------
+        ValueError
+            When ``f`` is not affine in ``w`` (no closed-form observation model).
+        """
+        if self._split is None:
+            raise ValueError(
+                f"{self.name}: f is not affine in the unknown functions "
+                f"{list(self.disturbance_names)}; give the plant an observation model"
+            )
+        f0, gain = (np.asarray(a, float) for a in self._split(np.asarray(x, float),
+                                                               np.asarray(u, float)))
+        gain = gain.reshape(self.n, self.p)
+        if np.linalg.svd(gain, compute_uv=False).min() < min_gain:
+            return None
+        rhs = np.asarray(xdot, float).reshape(self.n) - f0.reshape(self.n)
+        return np.linalg.lstsq(gain, rhs, rcond=None)[0]
 
     def _run(self, x_lo, x_hi, u, w_lo, w_hi, grad):
         (xl, ul, wl), shape = self._columns(x_lo, u, w_lo)
@@ -1110,6 +1203,7 @@ def declare(
     input_box,
     f: Callable,
     inclusion: str = "auto",
+    params: object = None,
 ) -> DeclaredSystem:
     """Declare a system of eq. (2) (a :class:`DeclaredSystem`).
 
@@ -1127,6 +1221,8 @@ def declare(
         ``f(x, u, w)`` on casadi ``SX`` column vectors, returning ``n`` expressions.
     inclusion : {"auto", "natural", "centred", "both"}
         See :attr:`DeclaredSystem.inclusion_mode`.
+    params : object, optional
+        Kept as :attr:`DeclaredSystem.params`.
 
     Raises
     ------
@@ -1158,6 +1254,7 @@ def declare(
         input_box=box,
         dynamics=f,
         inclusion_mode=inclusion,
+        params=params,
     )
 
 
@@ -1179,6 +1276,7 @@ def declare_car(params: CarParams | None = None) -> DeclaredSystem:
         unknowns={"g": ("1", ("X", "Y"))},
         input_box=([-p.a_max, -p.delta_max], [p.a_max, p.delta_max]),
         f=f,
+        params=p,
     )
 
 
@@ -1195,4 +1293,50 @@ def declare_quadrotor(params: QuadParams | None = None) -> DeclaredSystem:
         input_box=([-p.u1_max, -p.u2_max], [p.u1_max, p.u2_max]),
         f=lambda x, u, w: [x[1], -u[0] * ca.sin(x[4]) + w[0], x[3],
                            u[0] * ca.cos(x[4]) - p.a_g + w[1], x[5], u[1]],  # eq. (23)
+        params=p,
     )
+
+
+def load_system(spec: str) -> System:
+    """Load a user system named ``"module:attribute"`` or ``"path/to/file.py:attribute"``.
+
+    The attribute is a system (a :class:`DeclaredSystem` or any object satisfying the
+    :class:`~safemm.systems.System` protocol) or a callable without arguments that returns
+    one. A relative file path is taken from the working directory.
+
+    Raises
+    ------
+    ValueError
+        For a malformed spec, a missing file or module, a missing attribute, or an object
+        that is not a system; the message names the spec.
+    """
+    if not isinstance(spec, str) or ":" not in spec:
+        raise ValueError(f"a user system is named 'module:attribute' or 'file.py:attribute', got {spec!r}")
+    where, attr = spec.rsplit(":", 1)
+    if not where or not attr.isidentifier():
+        raise ValueError(f"a user system is named 'module:attribute' or 'file.py:attribute', got {spec!r}")
+    if where.endswith(".py") or "/" in where or "\\" in where:
+        path = Path(where).expanduser().resolve()
+        if not path.is_file():
+            raise ValueError(f"system {spec!r}: no file {str(path)!r}")
+        name = f"safemm_user_{path.stem}_{abs(hash(str(path))):x}"
+        loader = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(loader)
+        loader.loader.exec_module(module)
+    else:
+        try:
+            module = importlib.import_module(where)
+        except ImportError as e:
+            raise ValueError(f"system {spec!r}: cannot import {where!r} ({e})") from e
+    if not hasattr(module, attr):
+        public = sorted(k for k in vars(module) if not k.startswith("_"))
+        raise ValueError(f"system {spec!r}: {where!r} has no attribute {attr!r} (it has {public})")
+    obj = getattr(module, attr)
+    if callable(obj) and not isinstance(obj, System):
+        obj = obj()
+    if not isinstance(obj, System):
+        raise ValueError(
+            f"system {spec!r} is a {type(obj).__name__}, not a system (declare one with "
+            "safemm.declare.declare)"
+        )
+    return obj

@@ -410,3 +410,116 @@ def test_declared_boat_tubes_contain_monte_carlo_trajectories():
     print(f"\ndrag boat: {checked} trajectories, worst violation {worst:.3g}, final widths "
           f"{np.round(width.max(axis=0), 3).tolist()}")
     assert worst <= TOL
+
+
+# ---------------------------------------------------------------------------------------
+# Plants and user files
+# ---------------------------------------------------------------------------------------
+
+
+def test_ode_plant_of_declared_car_matches_builtin():
+    from safemm.plants import make_plant
+
+    steps = [np.array([3.0, 0.2]), np.array([-2.0, -0.1]), np.array([0.0, 0.3])]
+    runs = []
+    for system in (KinematicBicycle(CAR.params), declare_car(CAR.params)):
+        plant = make_plant("ode", "car", h=0.1, system=system)
+        plant.reset([0.0, 0.0, 0.1, 2.0])
+        runs.append([plant.step(u) for u in steps])
+    for a, b in zip(*runs):
+        np.testing.assert_allclose(b.path, a.path, rtol=1e-9, atol=1e-10)
+        assert (a.w_obs is None) == (b.w_obs is None)
+        if a.w_obs is not None:
+            np.testing.assert_allclose(b.w_obs, a.w_obs, rtol=1e-8, atol=1e-10)
+    assert runs[1][2].w_obs is None  # a = 0: the ice is not observable
+
+
+def test_unknown_from_derivative_needs_affine_w():
+    s = declare("sq", **BASE, f=lambda x, u, w: [x[1], u[0] * w[0] ** 2])
+    assert not s.affine_in_w
+    with pytest.raises(ValueError, match="not affine in the unknown functions"):
+        s.unknown_from_derivative(np.zeros(2), np.ones(1), np.zeros(2))
+    boat = drag_boat()
+    assert boat.affine_in_w
+    x, u, w = np.array([0.0, 1.0, 1.2, 0.3]), np.array([0.5, 0.1]), np.array([0.37])
+    np.testing.assert_allclose(boat.unknown_from_derivative(x, u, boat.f(x, u, w)), w)
+
+
+USER_FILE = '''
+import casadi as ca
+from safemm.declare import declare
+
+def make():
+    return declare(
+        "unicycle",
+        states={"px": "m", "py": "m", "psi": "rad"},
+        inputs={"v": "m/s", "r": "rad/s"},
+        unknowns={"drift": ("m/s", ("py",))},
+        input_box=([0.0, -1.0], [1.0, 1.0]),
+        f=lambda x, u, w: [u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]) + w[0], u[1]],
+    )
+
+unicycle = make()
+'''
+
+
+def test_user_system_from_a_file_runs_on_the_ode_plant(tmp_path):
+    from safemm.declare import load_system
+    from safemm.plants import make_plant
+
+    path = tmp_path / "my_system.py"
+    path.write_text(USER_FILE)
+    for attr in ("unicycle", "make"):
+        system = load_system(f"{path}:{attr}")
+        assert system.name == "unicycle" and system.gp_inputs == (1,)
+    plant = make_plant("ode", system.name, h=0.2, system=system,
+                       truth=lambda z: 0.1 * np.sin(np.asarray(z)[..., :1]))
+    plant.reset([0.0, 0.5, 0.0])
+    out = plant.step(np.array([1.0, 0.0]))
+    assert out.x[0] == pytest.approx(0.2, rel=1e-9)
+    np.testing.assert_allclose(out.w_obs, 0.1 * np.sin(out.x[1:2]), rtol=1e-9)
+    band = SineBand([0.1], [0.0], 0.0, system.gp_inputs)
+    tube = reach_tube(system, band, Box.point([0.0, 0.5, 0.0]), np.array([[1.0, 0.0]]), 0.2, 4)
+    assert tube.certified.all()
+    assert np.all(tube.lo[0, -1] - TOL <= out.x) and np.all(out.x <= tube.hi[0, -1] + TOL)
+    with pytest.raises(ValueError, match="has no attribute 'boat'"):
+        load_system(f"{path}:boat")
+    with pytest.raises(ValueError, match="no file"):
+        load_system(f"{tmp_path / 'missing.py'}:unicycle")
+    with pytest.raises(ValueError, match="is a int, not a system"):
+        load_system(f"{_int_file(tmp_path)}:answer")
+    assert load_system("safemm.declare:declare_car").name == "car"
+    with pytest.raises(ValueError, match="cannot import 'safemm.nothing'"):
+        load_system("safemm.nothing:car")
+    with pytest.raises(ValueError, match="module:attribute"):
+        load_system("unicycle")
+    with pytest.raises(ValueError, match="truth"):
+        make_plant("ode", system.name, h=0.2, system=system)
+
+
+def _int_file(tmp_path):
+    p = tmp_path / "not_a_system.py"
+    p.write_text("answer = 42\n")
+    return p
+
+
+def test_field_matches_the_builtin_quadrotor_on_duals():
+    """``field`` on :class:`~safemm.interval.Dual` (what the certifier evaluates) equals
+    the built-in's hand-written ``field``."""
+    from safemm.interval import DUAL_OPS, NUMPY_OPS, variables
+
+    declared = declare_quadrotor(QUAD.params)
+    rng = np.random.default_rng(3)
+    lo = rng.uniform(-1, 1, size=(50, 10))
+    hi = lo + rng.uniform(0, 0.2, size=(50, 10))
+    var = variables(lo, hi)
+    a = QUAD.field(var[:6], var[6:8], var[8:], DUAL_OPS)
+    b = declared.field(var[:6], var[6:8], var[8:], DUAL_OPS)
+    for fa, fb in zip(a, b):
+        np.testing.assert_allclose(fb.lo, fa.lo, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(fb.ghi, fa.ghi, rtol=1e-14, atol=1e-14)
+    x = rng.uniform(-1, 1, size=(6, 20))
+    np.testing.assert_allclose(np.array(declared.field(x, x[:2], x[:2], NUMPY_OPS)),
+                               np.array(QUAD.field(x, x[:2], x[:2], NUMPY_OPS)), rtol=1e-14)
+    with pytest.raises(ValueError, match="no atan in"):
+        declare_car().field([0.0] * 4, [0.0] * 2, [0.0], NUMPY_OPS)

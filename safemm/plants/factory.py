@@ -35,7 +35,9 @@ def make_plant(
     ----------
     kind : {"ode", "mujoco"}
         The paper's exact equations (:class:`OdePlant`) or the MuJoCo model.
-    system_name : {"car", "quadrotor"}
+    system_name : str
+        ``"car"`` or ``"quadrotor"``; for ``"ode"`` with ``system=`` a declared system
+        (:mod:`safemm.declare`), its name (a truth is then required).
     h : float
         Control step (s).
     truth : callable, optional
@@ -58,13 +60,19 @@ def make_plant(
     """
     if kind not in KINDS:
         raise ValueError(f"unknown plant kind {kind!r}; expected one of {KINDS}")
-    if system_name not in ("car", "quadrotor"):
-        raise ValueError(f"unknown system {system_name!r}; expected 'car' or 'quadrotor'")
+    declared = kind == "ode" and hasattr(kw.get("system"), "unknown_from_derivative")
+    if system_name not in ("car", "quadrotor") and not declared:
+        raise ValueError(
+            f"unknown system {system_name!r}; expected 'car' or 'quadrotor' (or an ODE plant "
+            "with system= a declared system)"
+        )
     if kind == "ode":
         for name, value in (("scene", scene), ("physics_dt", physics_dt)):
             if value is not None:
                 raise ValueError(f"{name}={value!r} is a MuJoCo option; the ODE plant has none")
         system = kw.pop("system", None) or make_system(system_name)
+        if truth is None and declared and system_name not in ("car", "quadrotor"):
+            raise ValueError(f"the ODE plant of the declared system {system_name!r} needs a truth")
         if truth is None:
             truth = reference_ice() if system_name == "car" else ReferenceWind()
         return OdePlant(system, truth, h, **kw)

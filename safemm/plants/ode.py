@@ -18,11 +18,13 @@ def measure_unknown(system: System, x, u, xdot, a_min: float = 1e-3):
 
     Car: ``g = 1 - v' / a`` (eq. (15)); None when ``|a| < a_min * a_max``.
     Quadrotor: ``g1 = vy' + u1 sin(theta)``, ``g2 = vz' - u1 cos(theta) + a_g`` (eq. (23)).
+    A declared system (:mod:`safemm.declare`, ``f`` affine in ``w``): the least-squares
+    ``w`` of ``f0(x, u) + G(x, u) w = x'``; None where ``G`` is nearly singular.
 
     Parameters
     ----------
     system : System
-        A built-in system (``"car"`` or ``"quadrotor"``).
+        A built-in system (``"car"`` or ``"quadrotor"``) or a declared one.
     x : ndarray, shape (n,)
         State where the derivative was measured.
     u : ndarray, shape (m,)
@@ -38,6 +40,10 @@ def measure_unknown(system: System, x, u, xdot, a_min: float = 1e-3):
         GP input (q,) and measured unknown (p,).
     """
     z = np.asarray(x, float)[list(system.gp_inputs)]
+    if hasattr(system, "unknown_from_derivative"):
+        # a declared system (safemm.declare): least squares on f = f0 + G w
+        w = system.unknown_from_derivative(x, u, xdot)
+        return (None, None) if w is None else (z, w)
     if system.name == "car":
         a = float(u[0])
         if abs(a) < a_min * system.params.a_max:
@@ -62,7 +68,7 @@ class OdePlant:
     Parameters
     ----------
     system : System
-        The model (``"car"`` or ``"quadrotor"``).
+        The model (``"car"``, ``"quadrotor"`` or a declared system).
     truth : callable
         Ground truth ``z (..., q) -> (..., p)`` of the unknown function.
     h : float
