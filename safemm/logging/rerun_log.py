@@ -456,7 +456,7 @@ class RerunLogger:
             rec.log(f"{root}/safe", rr.Boxes2D(mins=m, sizes=s, colors=rgba(SAFE_COLOR, 60), radii=rr.Radius.ui_points(1.5),
                                                draw_order=1.0), static=True)
             m, s = _boxes(info.goal.lo, info.goal.hi, dims, ext)
-            rec.log(f"{root}/goal", rr.Boxes2D(mins=m, sizes=s, colors=rgba(GOAL_BOX_COLOR, 90), labels="goal",
+            rec.log(f"{root}/goal", rr.Boxes2D(mins=m, sizes=s, colors=rgba(GOAL_BOX_COLOR, 90),
                                                radii=rr.Radius.ui_points(1.5), draw_order=2.0), static=True)
             drawn = [b for b in info.unsafe if np.any(np.isfinite(b.lo[dims]) | np.isfinite(b.hi[dims]))]
             centers, names = [], []
