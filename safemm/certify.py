@@ -177,11 +177,12 @@ class ReturnCertifier:
         ``dw`` is ``r = (-M)^-1 |T J_w| dw`` in ``z`` (``M`` the Metzler part of
         ``T A T^-1``, ``A`` the linearisation at the hover state ``x_e``; ``M`` Hurwitz
         makes the box embedding contract), and its image in the states is ``|T^-1| r``.
-        ``T`` is chosen to make that image small relative to ``state_scale``: starting
-        from the eigenvectors of ``A`` (measured on the quadrotor: a hull of 6.2 scale units
-        in eigen-coordinates, 1.0 after the search, ``benchmarks/bench_certify.py``), a
-        derivative-free search (Powell) over ``T``. Any invertible ``T`` is sound; the search
-        only decides how tight the certificates are."""
+        ``T`` is the law's own error coordinates when it declares them
+        (``coordinates()``, as :class:`~safemm.safety.QuadReturn` does), the identity for
+        ``coordinates="identity"``, and otherwise chosen to make that image small relative
+        to ``state_scale``: from the eigenvectors of ``A``, a derivative-free search
+        (Powell) over ``T``. Any invertible ``T`` is sound; the choice only decides how
+        tight the certificates are."""
         from scipy.optimize import minimize
 
         n = self.system.n
@@ -328,35 +329,43 @@ class ReturnCertifier:
             ok[i] = good
         return ok
 
+    def _linearised(self, bound, zlo, zhi):
+        """What every mean-value form over boxes ``[zlo, zhi]`` (coordinates ``z``)
+        needs: the boxes' ``x`` hulls, the bound of ``w`` over them, where the law's model
+        holds, the interval Jacobian of ``G = T F(x_e + V z, w)`` in ``z`` and in ``w``
+        (centred variables, :meth:`_jac_z`; boxes where the model does not hold are
+        replaced by the hover state, their rows are then unused) and the residual in
+        ``x`` (the law's sample-and-hold error plus the model error).
+
+        Returns ``(xlo, xhi, wlo, whi, valid, jgc, jgr, jwc, jwr, res)``: centre and radius
+        of ``dG/dz`` ``(N, n, n)`` and of ``dG/dw`` ``(N, n, p)``, and ``res`` ``(N, n)``."""
+        xlo, xhi = self._x_box(zlo, zhi)
+        gi = list(self.system.gp_inputs)
+        wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(xlo[:, gi], xhi[:, gi]))
+        valid = self._valid(zlo, zhi, xlo, xhi)
+        (jzl, jzh), (jwl, jwh) = self._jac_z(np.where(valid[:, None], zlo, 0.0),
+                                             np.where(valid[:, None], zhi, 0.0), wlo, whi)
+        fr_lo, fr_hi = self._last_range
+        jgc = np.einsum("ij,njk->nik", self.T, 0.5 * (jzl + jzh))
+        jgr = np.einsum("ij,njk->nik", self.Ta, 0.5 * (jzh - jzl))
+        jwc = np.einsum("ij,njk->nik", self.T, 0.5 * (jwl + jwh))
+        jwr = np.einsum("ij,njk->nik", self.Ta, 0.5 * (jwh - jwl))
+        res = self._sampling(np.where(valid[:, None], xlo, self.x_e),
+                             np.where(valid[:, None], xhi, self.x_e), wlo, whi, fr_lo, fr_hi)
+        if self.residual is not None:
+            res = res + self.residual
+        return xlo, xhi, wlo, whi, valid, jgc, jgr, jwc, jwr, res
+
     def _slopes(self, bound, zlo, zhi, a, b, tau):
         """Verified face slopes. Returns ``(a_star, b_star, E_lo, E_hi, x_lo, x_hi, ok)``:
         lower bounds of ``G_i`` on the lower faces swept with slopes ``a`` and upper bounds
         on the upper faces swept with ``b``, over the enclosure ``E`` they imply."""
         e_lo = zlo + tau * np.minimum(a, 0.0)
         e_hi = zhi + tau * np.maximum(b, 0.0)
-        j_lo, j_hi = e_lo, e_hi
-        xlo, xhi = self._x_box(j_lo, j_hi)
-        gi = list(self.system.gp_inputs)
-        wlo, whi = bound.box_bounds(xlo[:, gi], xhi[:, gi])
-        wlo, whi = np.asarray(wlo, float), np.asarray(whi, float)
-        valid = self._valid(j_lo, j_hi, xlo, xhi)
-        xlo_s = np.where(valid[:, None], xlo, self.x_e)
-        xhi_s = np.where(valid[:, None], xhi, self.x_e)
-        # Jacobian in z from centred variables; the value range |x'| over the box is the
-        # natural range intersected with the mean-value form at every operation
-        (jzl, jzh), (jwl, jwh) = self._jac_z(np.where(valid[:, None], j_lo, 0.0),
-                                             np.where(valid[:, None], j_hi, 0.0), wlo, whi)
-        fr_lo, fr_hi = self._last_range
-        jgc = np.einsum("ij,njk->nik", self.T, 0.5 * (jzl + jzh))
-        jgr = np.einsum("ij,njk->nik", self.Ta, 0.5 * (jzh - jzl))
+        xlo, xhi, wlo, whi, valid, jgc, jgr, jwc, jwr, res = self._linearised(bound, e_lo, e_hi)
         jga = np.abs(jgc) + jgr
-        jwc, jwr = 0.5 * (jwl + jwh), 0.5 * (jwh - jwl)
-        jgwa = np.abs(np.einsum("ij,njk->nik", self.T, jwc)) + np.einsum("ij,njk->nik", self.Ta, jwr)
+        jgwa = np.abs(jwc) + jwr
         wc, wr = 0.5 * (wlo + whi), 0.5 * (whi - wlo)
-        # residual in x: the model error and the sample-and-hold error of the law
-        res = self._sampling(xlo_s, xhi_s, wlo, whi, fr_lo, fr_hi)
-        if self.residual is not None:
-            res = res + self.residual
         res_z = res @ self.Ta.T
         n_box, n = zlo.shape
         ec, er = 0.5 * (e_lo + e_hi), 0.5 * (e_hi - e_lo)
@@ -429,23 +438,15 @@ class ReturnCertifier:
         w_r`` plus the law's sample-and-hold error and the model residual, mapped to
         ``z``. ``M r + d <= 0`` is therefore Nagumo's condition for the whole box."""
         n = self.system.n
-        zlo, zhi = -r[None], r[None]
-        xlo, xhi = self._x_box(zlo, zhi)
-        if not self._valid(zlo, zhi, xlo, xhi)[0]:
+        _, _, wlo, whi, valid, jgc, jgr, jwc, jwr, res = self._linearised(bound, -r[None], r[None])
+        if not valid[0]:
             return None
-        gi = list(self.system.gp_inputs)
-        wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(xlo[:, gi], xhi[:, gi]))
-        (jzl, jzh), (jwl, jwh) = self._jac_z(zlo, zhi, wlo, whi)
-        fr_lo, fr_hi = self._last_range
-        gc = self.T @ (0.5 * (jzl + jzh))[0]
-        gr = self.Ta @ (0.5 * (jzh - jzl))[0]
+        gc, gr = jgc[0], jgr[0]
         m = np.where(np.eye(n, dtype=bool), gc + gr, np.abs(gc) + gr)
         wc, wr = 0.5 * (wlo + whi), 0.5 * (whi - wlo)
         g0 = self.T @ self._field(self.x_e[None], wc)[0]
-        gw = np.abs(self.T @ (0.5 * (jwl + jwh))[0]) + self.Ta @ (0.5 * (jwh - jwl))[0]
-        res = self._sampling(xlo, xhi, wlo, whi, fr_lo, fr_hi)[0]
-        if self.residual is not None:
-            res = res + self.residual
+        gw = np.abs(jwc[0]) + jwr[0]
+        res = res[0]
         d = np.abs(g0) + gw @ wr[0] + self.Ta @ res
         return m, d
 
@@ -551,29 +552,15 @@ class ReturnCertifier:
         form around the box's centre (Jacobian in ``z`` from centred variables), with the
         law's sample-and-hold error and the model residual added. Returns
         ``(lower, upper, valid)``."""
-        xlo, xhi = self._x_box(zlo, zhi)
-        gi = list(self.system.gp_inputs)
-        wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(xlo[:, gi], xhi[:, gi]))
-        valid = self._valid(zlo, zhi, xlo, xhi)
-        zlo_s = np.where(valid[:, None], zlo, 0.0)
-        zhi_s = np.where(valid[:, None], zhi, 0.0)
-        xlo_s = np.where(valid[:, None], xlo, self.x_e)
-        xhi_s = np.where(valid[:, None], xhi, self.x_e)
-        (jzl, jzh), (jwl, jwh) = self._jac_z(zlo_s, zhi_s, wlo, whi)
-        fr_lo, fr_hi = self._last_range
-        t_c = self.T[comp]  # (M, n)
-        ta_c = self.Ta[comp]
-        jg = np.abs(np.einsum("mi,mij->mj", t_c, 0.5 * (jzl + jzh))) + np.einsum(
-            "mi,mij->mj", ta_c, 0.5 * (jzh - jzl))
-        jwg = np.abs(np.einsum("mi,mik->mk", t_c, 0.5 * (jwl + jwh))) + np.einsum(
-            "mi,mik->mk", ta_c, 0.5 * (jwh - jwl))
+        _, _, wlo, whi, valid, jgc, jgr, jwc, jwr, res = self._linearised(bound, zlo, zhi)
+        rows = np.arange(len(comp))
+        jg = np.abs(jgc[rows, comp]) + jgr[rows, comp]
+        jwg = np.abs(jwc[rows, comp]) + jwr[rows, comp]
+        t_c, ta_c = self.T[comp], self.Ta[comp]
         zc, zr = 0.5 * (zlo + zhi), 0.5 * (zhi - zlo)
         wc, wr = 0.5 * (wlo + whi), 0.5 * (whi - wlo)
         xc = np.where(valid[:, None], self.x_e + zc @ self.V.T, self.x_e)
         gc = np.einsum("mi,mi->m", t_c, self._field(xc, wc))
-        res = self._sampling(xlo_s, xhi_s, wlo, whi, fr_lo, fr_hi)
-        if self.residual is not None:
-            res = res + self.residual
         spread = (np.einsum("mk,mk->m", jg, zr) + np.einsum("mk,mk->m", jwg, wr)
                   + np.einsum("mi,mi->m", ta_c, res))
         pad = PAD * (1.0 + np.abs(gc) + spread)
