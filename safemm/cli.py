@@ -1,9 +1,12 @@
-"""The ``safemm`` command line: ``safemm run``, ``safemm replay``, ``safemm list``.
+"""The ``safemm`` command line: ``safemm run``, ``safemm replay``, ``safemm list``,
+``safemm layout``.
 
     safemm run quad                       # MuJoCo quadrotor, logs under logs/
     safemm run car_paper --summary-json out.json
     safemm run --scenario my.toml --steps 50 --serve
+    safemm run quad --foxglove            # also live to Foxglove (ws://127.0.0.1:8765)
     safemm replay logs/quad-20261214-101010.mcap --rrd replay.rrd
+    safemm layout quadrotor               # path of the Foxglove layout
 
 This module (and the ``sims/`` scripts) is where a rerun recording is started; library
 code only logs into the recording it is given.
@@ -36,6 +39,8 @@ __all__ = [
     "EXIT_UNSAFE",
     "EXIT_INTERRUPTED",
     "EXIT_TERMINATED",
+    "EXIT_CORRUPT",
+    "FOXGLOVE_PORT",
 ]
 
 EXIT_OK = 0
@@ -48,6 +53,11 @@ EXIT_INTERRUPTED = 130
 """Stopped by Ctrl-C (SIGINT); the logs are finalised."""
 EXIT_TERMINATED = 143
 """Stopped by SIGTERM; the logs are finalised."""
+EXIT_CORRUPT = 4
+"""``safemm replay``: the MCAP file is corrupted (damaged bytes, not merely cut short)."""
+
+FOXGLOVE_PORT = 8765
+"""Port of the live Foxglove server of ``--foxglove`` without a value (Foxglove's usual)."""
 
 EXIT_EPILOG = f"""\
 exit status:
@@ -57,6 +67,7 @@ exit status:
   {EXIT_UNSAFE}    the run entered an unsafe box (even if interrupted afterwards)
   {EXIT_INTERRUPTED}  interrupted by Ctrl-C (SIGINT); logs finalised, summary says interrupted
   {EXIT_TERMINATED}  terminated by SIGTERM; the same
+  {EXIT_CORRUPT}    (safemm replay) the MCAP file is corrupted, not merely cut short
 """
 
 
@@ -97,6 +108,19 @@ def _add_run_args(p: argparse.ArgumentParser, sim_default: str | None = None) ->
     p.add_argument("--threads", type=int, default=1,
                    help="threads of the compiled rollout (default 1, by measurement)")
     add_logging_args(p)
+    p.add_argument("--foxglove", nargs="?", type=_port, const=FOXGLOVE_PORT, default=None, metavar="PORT",
+                   help=f"also serve the run live to Foxglove on ws://127.0.0.1:PORT (default {FOXGLOVE_PORT}; "
+                        "0: any free port), beside the MCAP file")
+
+
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a port must be an integer in 0..65535, got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a port must be in 0..65535, got {port}")
+    return port
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--rrd", metavar="OUT", help="write the recording to this .rrd file")
     rp.add_argument("--serve", action="store_true", help="serve a web viewer instead")
     sub.add_parser("list", help="list the built-in scenarios")
+    lp = sub.add_parser("layout", help="print the path of a system's Foxglove layout (import it in Foxglove)")
+    lp.add_argument("system", metavar="SYSTEM", help="car, quadrotor (or quad)")
     return parser
 
 
@@ -171,6 +197,10 @@ def _prepare_outputs(args: argparse.Namespace, scn) -> list[Path]:
     from safemm.logging import check_connect, default_mcap_path, default_rrd_path
 
     check_connect(args.connect)
+    if getattr(args, "foxglove", None) is not None:
+        if args.no_mcap:
+            raise ValueError(f"--foxglove {args.foxglove} serves the MCAP's messages live: drop --no-mcap")
+        _check_port(args.foxglove)
     reserved: list[Path] = []
     if args.summary_json and args.summary_json != "-":
         _check_writable(Path(args.summary_json), "--summary-json")
@@ -192,6 +222,21 @@ def _prepare_outputs(args: argparse.Namespace, scn) -> list[Path]:
         _remove_empty(reserved)
         raise
     return reserved
+
+
+def _check_port(port: int, host: str = "127.0.0.1") -> None:
+    """Raise ValueError (naming the port) if ``host:port`` cannot be listened on."""
+    import socket
+
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise ValueError(f"--foxglove {port}: cannot listen on {host}:{port} ({exc.strerror or exc}); "
+                             "choose another port, or 0 for any free one") from None
 
 
 def _remove_empty(paths: list[Path]) -> None:
@@ -238,12 +283,27 @@ def _loggers(args, scn, tap: _SummaryTap | None = None):
                 print(f"serving the recording: open {args.serve_web_url} "
                       f"(or `rerun --connect {args.serve_grpc_url}`)", file=sys.stderr, flush=True)
         if not args.no_mcap:
-            out.append(McapLogger(args.mcap or default_mcap_path(scn.name), frames=args.frames))
+            live = getattr(args, "foxglove", None)
+            mcap = McapLogger(args.mcap or default_mcap_path(scn.name), frames=args.frames, live_port=live)
+            out.append(mcap)
+            if mcap.live_url is not None:
+                print(f"serving the run to Foxglove: {mcap.live_url} (Open connection > Foxglove WebSocket; "
+                      f"layout {_layout_or_none(info.system)})", file=sys.stderr, flush=True)
         if out and tap is not None:
             out.append(tap)
         return out
 
     return factory
+
+
+def _layout_or_none(system: str) -> str | None:
+    """Path of the system's installed Foxglove layout, or None if it has none."""
+    from safemm.logging.foxglove_layout import layout_path
+
+    try:
+        return str(layout_path(system))
+    except (ValueError, FileNotFoundError):
+        return None
 
 
 # -- the summary ---------------------------------------------------------------------------
@@ -428,6 +488,10 @@ def _run(args: argparse.Namespace, scn, reserved: list[Path]) -> int:
                if p is not None and Path(p).is_file()]
     if written:
         print("wrote " + ", ".join(written), file=sys.stderr)
+    if args.mcap is not None and Path(args.mcap).is_file():
+        layout = _layout_or_none(scn.system)
+        if layout is not None:
+            print(f"Foxglove: open {args.mcap} and import the layout {layout}", file=sys.stderr)
     if stopped is not None:
         print(f"{scn.name}: {'TERMINATED' if isinstance(stopped, _Terminated) else 'INTERRUPTED'} "
               f"after {summary.get('steps', 0)} steps; logs are finalised", file=sys.stderr)
@@ -457,12 +521,19 @@ def _serve_until_interrupted() -> KeyboardInterrupt | None:
 
 
 def replay_command(args: argparse.Namespace) -> int:
-    """``safemm replay``: re-log an MCAP into rerun and print its summary."""
-    from safemm.logging import replay, start_rerun
+    """``safemm replay``: re-log an MCAP into rerun and print its summary; a corrupted
+    file is one line on standard error and :data:`EXIT_CORRUPT`."""
+    from safemm.logging import read_run, replay, start_rerun
+    from safemm.logging.replay import CorruptMcapError
 
     path = Path(args.mcap)
     if not path.is_file():
         raise FileNotFoundError(f"no such MCAP file: {path}")
+    try:
+        run = read_run(path)
+    except CorruptMcapError as exc:
+        print(f"safemm: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_CORRUPT
     sink = argparse.Namespace(
         serve=args.serve,
         rrd=Path(args.rrd) if args.rrd else path.with_suffix(".replay.rrd"),
@@ -477,7 +548,7 @@ def replay_command(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
     else:
         print(f"writing {sink.rrd}")
-    summary = replay(path, rec, disconnect=not args.serve)
+    summary = replay(run, rec, disconnect=not args.serve)
     rec.flush()
     if args.serve:
         _serve_until_interrupted()
@@ -543,6 +614,11 @@ def main(argv: list[str] | None = None) -> int:
             return run_command(args)
         if args.command == "replay":
             return replay_command(args)
+        if args.command == "layout":
+            from safemm.logging.foxglove_layout import layout_path
+
+            print(layout_path(args.system))
+            return 0
         from safemm.scenario import builtin_scenarios
 
         print("\n".join(builtin_scenarios()))

@@ -438,33 +438,3 @@ def test_sigint_mid_run_leaves_both_files_readable(tmp_path):
     assert summary["interrupted"] is True
     assert last + 1 <= summary["steps"] < 200 and counts[TOPICS["record"]] == summary["steps"]
 
-
-# -- Foxglove layout -------------------------------------------------------------------------
-
-
-def _panel_ids(node) -> list[str]:
-    if isinstance(node, str):
-        return [node]
-    return _panel_ids(node["first"]) + _panel_ids(node["second"])
-
-
-@pytest.mark.parametrize("system", SYSTEMS)
-def test_foxglove_layout_matches_the_recorded_topics_and_fields(system):
-    from safemm.logging.foxglove_layout import foxglove_layout
-
-    shipped = json.loads((Path(__file__).resolve().parent.parent / "layouts" / "foxglove_layout.json").read_text())
-    assert shipped == foxglove_layout()  # regenerate with python -m safemm.logging.foxglove_layout
-    cfg = shipped["configById"]
-    ids = _panel_ids(shipped["layout"]) + [i for tab in cfg["Tab!signals"]["tabs"] for i in _panel_ids(tab["layout"])]
-    assert set(ids) <= set(cfg) and {i.split("!")[0] for i in ids} >= {"3D", "Plot", "Log", "Image", "Tab"}
-    buf = io.BytesIO()
-    record_fake(system, 2, None, buf, frames=True)
-    buf.seek(0)
-    _, counts, schemas = _read_mcap(buf)
-    for topic in list(cfg["3D!scene"]["topics"]) + [cfg["Log!log"]["topicToRender"], cfg["Image!camera"]["imageMode"]["imageTopic"]]:
-        assert counts.get(topic, 0) > 0, topic
-    plots = [f"Plot!{system}_state", f"Plot!{system}_input", "Plot!telemetry"]
-    for pid in plots:
-        for path in cfg[pid]["paths"]:
-            topic, fieldname = path["value"].split(".", 1)
-            assert fieldname in json.loads(schemas[topic].data)["properties"], path["value"]

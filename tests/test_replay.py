@@ -16,7 +16,7 @@ import pytest
 import rerun as rr
 
 from safemm.logging import mcap_log, replay
-from safemm.logging.replay import read_run
+from safemm.logging.replay import CorruptMcapError, read_run
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fake_run import assert_gp_equal, assert_record_equal, record_fake, rrd_entities, rrd_verify
@@ -142,3 +142,51 @@ def test_replay_rejects_what_is_not_a_run(tmp_path):
         replay(tmp_path / "absent.mcap", rec)
     with pytest.raises(TypeError, match="RecordingStream"):
         replay(other, "out.rrd")
+
+
+def _flipped(data: bytes, at: float, n: int = 8) -> bytes:
+    d = bytearray(data)
+    i = int(len(d) * at)
+    for j in range(i, i + n):
+        d[j] ^= 0xFF
+    return bytes(d)
+
+
+@pytest.mark.parametrize("at", [0.3, 0.5, 0.8])
+def test_corrupted_file_is_refused_not_replayed_as_cut(tmp_path, monkeypatch, at):
+    monkeypatch.setattr(mcap_log, "FLUSH_PERIOD_S", 0.0)  # one chunk per step
+    mcap = tmp_path / "run.mcap"
+    record_fake("car", 10, None, mcap)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(_flipped(mcap.read_bytes(), at))
+    with pytest.raises(CorruptMcapError, match=r"bad\.mcap is a corrupted MCAP file \(CRCValidationError"):
+        read_run(bad)
+    rec = rr.RecordingStream("test-corrupt")
+    with pytest.raises(CorruptMcapError, match="corrupted"):
+        replay(bad, rec)
+    # damaged and then cut: still corrupted (the damage comes first)
+    (tmp_path / "badcut.mcap").write_bytes(bad.read_bytes()[: int(len(bad.read_bytes()) * 0.9)])
+    if at < 0.8:
+        with pytest.raises(CorruptMcapError):
+            read_run(tmp_path / "badcut.mcap")
+
+
+def test_cli_replay_tells_corrupted_from_cut(tmp_path, monkeypatch, capsys):
+    from safemm.cli import EXIT_CORRUPT, main
+
+    monkeypatch.setattr(mcap_log, "FLUSH_PERIOD_S", 0.0)
+    mcap = tmp_path / "run.mcap"
+    record_fake("quadrotor", 6, None, mcap)
+    data = mcap.read_bytes()
+    (tmp_path / "bad.mcap").write_bytes(_flipped(data, 0.5))
+    (tmp_path / "cut.mcap").write_bytes(data[: int(len(data) * 0.7)])
+    assert main(["replay", str(tmp_path / "bad.mcap"), "--rrd", str(tmp_path / "bad.rrd")]) == EXIT_CORRUPT == 4
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "bad.mcap is a corrupted MCAP file" in err and "writer killed" not in err
+    assert not (tmp_path / "bad.rrd").exists()  # nothing written from a damaged file
+    with pytest.warns(UserWarning, match="truncated"):
+        assert main(["replay", str(tmp_path / "cut.mcap"), "--rrd", str(tmp_path / "cut.rrd")]) == 0
+    err = capsys.readouterr().err
+    assert "no footer (writer killed)" in err and "corrupted" not in err
+    rc, text = rrd_verify(tmp_path / "cut.rrd")
+    assert rc == 0, text

@@ -5,18 +5,27 @@ The MCAP written by :class:`~safemm.logging.McapLogger` carries the run's
 :class:`~safemm.records.GPSnapshot` as JSON (:mod:`safemm.logging.codec`) and the camera
 frames as JPEG; the replay rebuilds them and logs them through
 :class:`~safemm.logging.RerunLogger`, so the result looks exactly like a live run.
+
+A file cut short (the writer was killed: no footer, or a last record cut off) is read as
+far as it goes (:attr:`RecordedRun.truncated`; a file without MCAP's closing magic whose
+last record runs past its end). A file whose bytes are damaged (a chunk's
+CRC does not match, a record is invalid, or the reader runs past the end of a file that
+does end with MCAP's closing magic) raises :class:`CorruptMcapError` instead: its records
+cannot be trusted.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import struct
 import warnings
 from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
 import rerun as rr
+from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
 from mcap.reader import NonSeekingReader
 
 from safemm.logging import codec
@@ -25,9 +34,18 @@ from safemm.logging.mcap_log import TOPICS
 from safemm.logging.rerun_log import RerunLogger
 from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
 
-__all__ = ["replay", "read_run", "RecordedRun", "rebuilt_summary"]
+__all__ = ["replay", "read_run", "RecordedRun", "rebuilt_summary", "CorruptMcapError"]
 
 _MAGIC = b"\x89MCAP0\r\n"
+
+_CUT_SHORT = (EndOfFile, struct.error, RecordLengthLimitExceeded)
+"""What the MCAP reader raises when the data ends inside a record; a killed writer also
+leaves the chunk it was filling with its placeholder length (2^64 - 1), past any limit."""
+
+
+class CorruptMcapError(ValueError):
+    """An MCAP file whose bytes are damaged (not merely cut short); the message names the
+    file and the reader's error."""
 
 
 class RecordedRun:
@@ -104,8 +122,19 @@ def _open(source: str | Path | bytes | BinaryIO) -> bytes:
     raise TypeError(f"source must be a path, bytes or a binary file, got {type(source).__name__}")
 
 
+def _cut_or_corrupt(exc: Exception, data: bytes, name: str) -> None:
+    """Return if ``exc`` means the data was cut short (the writer was killed); raise
+    :class:`CorruptMcapError` if the bytes are damaged."""
+    if isinstance(exc, _CUT_SHORT) and not data.endswith(_MAGIC):
+        return
+    what = " ".join(str(exc).split()) or "the data ends inside a record of a file that has its closing magic"
+    raise CorruptMcapError(f"{name} is a corrupted MCAP file ({type(exc).__name__}: {what}); not replayed") from None
+
+
 def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
     """Recover a run from an MCAP file, as far as it goes if the writer was killed.
+
+    Chunk and data-section CRCs are checked.
 
     Parameters
     ----------
@@ -113,16 +142,20 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
 
     Raises
     ------
+    CorruptMcapError
+        If the file's bytes are damaged (CRC mismatch, invalid record), as opposed to cut.
     ValueError
         If the file holds no ``/run/info`` message (not a safemm run).
     """
     data = _open(source)
+    name = str(source) if isinstance(source, (str, Path)) else "<stream>"
     run = RecordedRun()
     run.truncated = not data.endswith(_MAGIC)
     try:
-        for md in NonSeekingReader(io.BytesIO(data)).iter_metadata():
+        for md in NonSeekingReader(io.BytesIO(data), validate_crcs=True).iter_metadata():
             run.metadata[md.name] = dict(md.metadata)
-    except Exception:
+    except Exception as exc:
+        _cut_or_corrupt(exc, data, name)
         run.truncated = True
     records: list[dict] = []
     gps: dict[int, GPSnapshot] = {}
@@ -130,7 +163,8 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
     frames_by_time: dict[int, bytes] = {}
     wanted = [TOPICS[k] for k in ("info", "record", "gp", "camera")]
     try:
-        for _schema, channel, msg in NonSeekingReader(io.BytesIO(data)).iter_messages(topics=wanted, log_time_order=False):
+        reader = NonSeekingReader(io.BytesIO(data), validate_crcs=True)
+        for _schema, channel, msg in reader.iter_messages(topics=wanted, log_time_order=False):
             if channel.topic == TOPICS["info"] and run.info is None:
                 run.info = codec.info_from_json(json.loads(msg.data))
             elif channel.topic == TOPICS["record"]:
@@ -148,7 +182,8 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
             elif channel.topic == TOPICS["camera"]:
                 fields = _protobuf_fields(msg.data)
                 frames_by_time[msg.log_time] = fields.get(2, b"")
-    except Exception:
+    except Exception as exc:
+        _cut_or_corrupt(exc, data, name)
         run.truncated = True
     if run.info is None:
         raise ValueError("no /run/info message in the MCAP: not a safemm run, or cut before its first step")
@@ -219,15 +254,17 @@ def rebuilt_summary(run: RecordedRun) -> dict:
     }
 
 
-def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream, *, disconnect: bool = True) -> dict:
+def replay(path: str | Path | bytes | BinaryIO | RecordedRun, recording: rr.RecordingStream, *,
+           disconnect: bool = True) -> dict:
     """Re-log a recorded MCAP run through :class:`RerunLogger` into ``recording``.
 
     Sends :func:`default_blueprint` of the run (with its first GP snapshot), then the same entities as a live run.
 
     Parameters
     ----------
-    path : path, bytes or binary file
-        An MCAP written by :class:`~safemm.logging.McapLogger`, possibly without footer.
+    path : path, bytes, binary file or RecordedRun
+        An MCAP written by :class:`~safemm.logging.McapLogger`, possibly without footer,
+        or what :func:`read_run` recovered from one.
     recording : rerun.RecordingStream
         Destination (the caller sets its sink).
     disconnect : bool
@@ -240,10 +277,15 @@ def replay(path: str | Path | bytes | BinaryIO, recording: rr.RecordingStream, *
         The run's summary: from the ``summary`` metadata, or rebuilt from the messages if
         the writer never finished (``rebuilt: True``); ``truncated`` says whether the
         file was cut. A cut file also raises a :class:`UserWarning`.
+
+    Raises
+    ------
+    CorruptMcapError
+        If the file is damaged (see :func:`read_run`).
     """
     if not isinstance(recording, rr.RecordingStream):
         raise TypeError(f"recording must be a rerun.RecordingStream, got {type(recording).__name__}")
-    run = read_run(path)
+    run = path if isinstance(path, RecordedRun) else read_run(path)
     if run.truncated:
         warnings.warn(
             f"MCAP {path if isinstance(path, (str, Path)) else '<stream>'} is truncated (no footer: the writer was "
