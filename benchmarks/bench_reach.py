@@ -4,10 +4,15 @@
 
 The quadrotor's tube over its horizon (5 steps x 8 sub-steps) and the car's (4 x 7), one
 sequence and 1024 at once, certified integrator on the certified GP bound (cell tables),
-numpy implementation vs the compiled (numba) twin with 1 and 2 threads, and the paper's
-RK4 (numpy) for reference. Prints medians and the ratio to the numpy certified baseline
-measured in the same run. Then the tightness: median final-box width of the certified
-tube with 0, 1 and 3 enclosure contractions, relative to the (unsound) RK4 tube.
+numpy implementation vs the compiled (numba) twin with 1 and 2 threads in both layouts
+(``aos``: one sequence at a time, version 1's kernel; ``soa``: blocks of
+``_kernels.BLOCK`` sequences, the loop over sequences innermost), and the paper's RK4
+(numpy) for reference. Prints medians and the ratios to the numpy certified baseline and
+to the per-sequence (``aos``) kernel, all measured in the same run; the two layouts are
+timed alternately, repeat by repeat, so that load from other processes hits both alike
+(the medians are still only as good as the machine is quiet: run with more repeats on a
+loaded machine). Then the tightness: median final-box width of the certified tube with 0,
+1 and 3 enclosure contractions, relative to the (unsound) RK4 tube.
 """
 
 import argparse
@@ -18,7 +23,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 import safemm.reach as reach
-from safemm import Box
+from safemm import Box, _kernels
 from safemm.gp import GPLearner
 from safemm.plants import ReferenceWind, reference_ice
 from safemm.reach import reach_tube
@@ -56,11 +61,32 @@ def _time(fn, repeats):
     return float(np.median(ts))
 
 
+def _time_layouts(fn, repeats):
+    """Median time of ``fn`` under each kernel layout, the layouts alternating."""
+    ts = {layout: [] for layout in _kernels.LAYOUTS}
+    default = _kernels.LAYOUT
+    try:
+        for layout in ts:
+            _kernels.LAYOUT = layout
+            fn()
+        for _ in range(repeats):
+            for layout in ts:
+                _kernels.LAYOUT = layout
+                t0 = time.perf_counter()
+                fn()
+                ts[layout].append(time.perf_counter() - t0)
+    finally:
+        _kernels.LAYOUT = default
+    return {layout: float(np.median(t)) for layout, t in ts.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args()
-    print(f"{'system':<10} {'N':>5} {'variant':<22} {'us/sequence':>12} {'x numpy':>8}")
+    print(f"median of {args.repeats} repeats (compiled) and {max(2, args.repeats // 2)} (numpy); "
+          f"SoA block of {_kernels.BLOCK} sequences, default layout {_kernels.LAYOUT!r}")
+    print(f"{'system':<10} {'N':>5} {'variant':<28} {'us/sequence':>12} {'x numpy':>8} {'x aos':>6}")
     for name in ("quad_paper", "car_paper"):
         scn, system, table, U = _setup(name)
         x0 = Box.point(scn.x0)
@@ -72,13 +98,17 @@ def main() -> None:
                                           backend=backend)
 
             base = _time(run("numpy"), max(2, args.repeats // 2))
-            rows = [("numpy certified", base)]
+            rows = [("numpy certified", base, None)]
             for threads in (1, 2):
                 numba.set_num_threads(threads)
-                rows.append((f"compiled, {threads} thread(s)", _time(run("compiled"), args.repeats)))
-            rows.append(("numpy rk4 (paper)", _time(run("numpy", "rk4"), max(2, args.repeats // 2))))
-            for label, t in rows:
-                print(f"{system.name:<10} {n:>5} {label:<22} {t / n * 1e6:>12.1f} {base / t:>8.1f}")
+                ts = _time_layouts(run("compiled"), args.repeats)
+                for layout, t in ts.items():
+                    rows.append((f"compiled {layout}, {threads} thread(s)", t, ts["aos"]))
+            rows.append(("numpy rk4 (paper)", _time(run("numpy", "rk4"), max(2, args.repeats // 2)),
+                         None))
+            for label, t, aos in rows:
+                vs = f"{aos / t:>6.2f}" if aos is not None else f"{'':>6}"
+                print(f"{system.name:<10} {n:>5} {label:<28} {t / n * 1e6:>12.1f} {base / t:>8.1f} {vs}")
     print(f"\n{'system':<10} {'contractions':>12} {'width / rk4 width (median over states)':>40}")
     for name in ("quad_paper", "car_paper"):
         scn, system, table, U = _setup(name)
