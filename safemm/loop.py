@@ -709,6 +709,12 @@ def _summary(ep: Episode, records: list[StepRecord], *, reached: bool, interrupt
         "fallback_steps": modes["fallback"],
         "band_violations": sum(r.band_violation for r in records),
         "return_certified_steps": sum(bool(r.return_certified) for r in records),
+        # Assumption 1 taken on trust: fallback steps with no certified return in force
+        "uncertified_fallback_steps": sum(r.mode == "fallback" and not r.return_certified
+                                          for r in records),
+        # steps ending outside the safe box X_s (a certified return may leave it; an
+        # uncertified one leaving it is the safety net failing to hold)
+        "outside_safe_steps": sum(not ep.info.safe.contains(r.x_next) for r in records),
         "containment": {
             "checked": sum(r.containment_checked for r in records),
             "violations": sum(r.containment_checked and not r.contained for r in records),

@@ -199,6 +199,10 @@ def _maybe_xfail(name: str, findings: dict) -> list:
     return []
 
 
+def scn_safe(case):
+    return load_scenario(case.scenario).safe
+
+
 @pytest.mark.parametrize("name", LOGGED)
 def test_forced_fallback_runs_to_the_end_and_is_logged(runs, name):
     run = runs(name)
@@ -210,6 +214,12 @@ def test_forced_fallback_runs_to_the_end_and_is_logged(runs, name):
     assert run.refused_from is not None, f"no explore step to shift: {modes}"
     assert set(modes[run.refused_from:]) == {"fallback"}, modes
     assert s["fallback_steps"] == modes.count("fallback")
+    # the summary says on how many fallback steps Assumption 1 was taken on trust
+    uncertified = sum(r.mode == "fallback" and not r.return_certified for r in recs)
+    assert s["uncertified_fallback_steps"] == uncertified
+    if not load_scenario(case.scenario).safety.certify:
+        assert uncertified == s["fallback_steps"]
+    assert s["outside_safe_steps"] == sum(not scn_safe(case).contains(r.x_next) for r in recs)
     # pi_safe ran for many steps after the saved plan's remaining actions
     shifted = (load_scenario(case.scenario).horizon - 1) if case.shift else 0
     assert len(recs) - run.refused_from - shifted >= 5, modes
