@@ -58,11 +58,11 @@ def _time(fn, repeats):
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    return float(np.median(ts)), float(np.min(ts))
 
 
 def _time_layouts(fn, repeats):
-    """Median time of ``fn`` under each kernel layout, the layouts alternating."""
+    """Median and best time of ``fn`` under each kernel layout, the layouts alternating."""
     ts = {layout: [] for layout in _kernels.LAYOUTS}
     default = _kernels.LAYOUT
     try:
@@ -77,7 +77,7 @@ def _time_layouts(fn, repeats):
                 ts[layout].append(time.perf_counter() - t0)
     finally:
         _kernels.LAYOUT = default
-    return {layout: float(np.median(t)) for layout, t in ts.items()}
+    return {layout: (float(np.median(t)), float(np.min(t))) for layout, t in ts.items()}
 
 
 def main() -> None:
@@ -86,7 +86,8 @@ def main() -> None:
     args = ap.parse_args()
     print(f"median of {args.repeats} repeats (compiled) and {max(2, args.repeats // 2)} (numpy); "
           f"SoA block of {_kernels.BLOCK} sequences, default layout {_kernels.LAYOUT!r}")
-    print(f"{'system':<10} {'N':>5} {'variant':<28} {'us/sequence':>12} {'x numpy':>8} {'x aos':>6}")
+    print("us/sequence: median (best) over the repeats; ratios of the medians")
+    print(f"{'system':<10} {'N':>5} {'variant':<28} {'us/sequence':>18} {'x numpy':>8} {'x aos':>6}")
     for name in ("quad_paper", "car_paper"):
         scn, system, table, U = _setup(name)
         x0 = Box.point(scn.x0)
@@ -99,6 +100,7 @@ def main() -> None:
 
             base = _time(run("numpy"), max(2, args.repeats // 2))
             rows = [("numpy certified", base, None)]
+            base = base[0]
             for threads in (1, 2):
                 numba.set_num_threads(threads)
                 ts = _time_layouts(run("compiled"), args.repeats)
@@ -107,8 +109,10 @@ def main() -> None:
             rows.append(("numpy rk4 (paper)", _time(run("numpy", "rk4"), max(2, args.repeats // 2)),
                          None))
             for label, t, aos in rows:
-                vs = f"{aos / t:>6.2f}" if aos is not None else f"{'':>6}"
-                print(f"{system.name:<10} {n:>5} {label:<28} {t / n * 1e6:>12.1f} {base / t:>8.1f} {vs}")
+                (t, best) = t
+                vs = f"{aos[0] / t:>6.2f}" if aos is not None else f"{'':>6}"
+                us = f"{t / n * 1e6:.1f} ({best / n * 1e6:.1f})"
+                print(f"{system.name:<10} {n:>5} {label:<28} {us:>18} {base / t:>8.1f} {vs}")
     print(f"\n{'system':<10} {'contractions':>12} {'width / rk4 width (median over states)':>40}")
     for name in ("quad_paper", "car_paper"):
         scn, system, table, U = _setup(name)

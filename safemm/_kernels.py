@@ -6,6 +6,12 @@ planner evaluates thousands of sequences per control step and numpy's per-call o
 dominates at that size (measured in ``benchmarks/bench_reach.py``). The tests check that
 both give the same boxes.
 
+Two layouts give the same boxes bit for bit (``tests/test_kernels_soa.py``): ``"aos"``
+runs one sequence at a time (:func:`_one`, version 1's kernel) and ``"soa"`` (the
+default, :data:`LAYOUT`) blocks of :data:`BLOCK` sequences with the loop over the block's
+lanes innermost and per-lane masks in place of the data-dependent branches
+(:func:`_block`), about five times faster per sequence at 1,024 sequences on one thread.
+
 Systems are identified by a small integer code and a parameter vector:
 
 - ``CAR`` (eq. (16)): ``prm = (l_f, l_r)``
