@@ -187,11 +187,11 @@ class ReturnCertifier:
 
         n = self.system.n
         xe = np.asarray(self.safety.equilibrium, float)
-        we = np.asarray(self.safety.wind_ff, float)
+        we = np.asarray(self.safety.w_nominal, float)
         (jxl, jxh), (jwl, jwh) = self._jac(xe[None], xe[None], we[None], we[None])
         a = 0.5 * (jxl[0] + jxh[0])
         jw = 0.5 * (jwl[0] + jwh[0])
-        sc = np.asarray(self.safety.state_scale, float)
+        sc = np.asarray(getattr(self.safety, "state_scale", np.ones(n)), float)
         dw = np.ones(jw.shape[1])
         eye = np.eye(n, dtype=bool)
         # linear model of the sample-and-hold error: |e| <= dt |df/du| |dpi/dx| |A| |x - x_e|
@@ -312,14 +312,16 @@ class ReturnCertifier:
 
     def _valid(self, zlo, zhi, xlo, xhi) -> np.ndarray:
         """Where the law's closed-loop model holds on the boxes (``z`` and their ``x``
-        hulls): ``|theta| < 1.4`` and the law's inputs inside ``U`` (so that the plant
-        applies them unclipped). The inputs' ranges come from centred variables over the
-        box in ``z`` (:func:`~safemm.interval.affine_variables`): the natural range over
-        the ``x`` hull intersected with the mean-value form at every operation."""
-        th_ok = (xlo[:, 4] > -1.4) & (xhi[:, 4] < 1.4)
-        ok = th_ok.copy()
-        if th_ok.any():
-            i = np.flatnonzero(th_ok)
+        hulls): inside the law's ``domain`` (the quadrotor: ``|theta| < 1.4``) and with the
+        law's inputs inside ``U`` (so that the plant applies them unclipped). The inputs'
+        ranges come from centred variables over the box in ``z``
+        (:func:`~safemm.interval.affine_variables`): the natural range over the ``x`` hull
+        intersected with the mean-value form at every operation."""
+        domain = getattr(self.safety, "domain", None)
+        in_domain = np.ones(len(xlo), bool) if domain is None else np.asarray(domain(xlo, xhi), bool)
+        ok = in_domain.copy()
+        if in_domain.any():
+            i = np.flatnonzero(in_domain)
             xs, _ = affine_variables(zlo[i], zhi[i], self.x_e, self.V,
                                      np.zeros((len(i), 0)), np.zeros((len(i), 0)))
             u = self.safety.law(xs, DUAL_OPS)
@@ -578,9 +580,11 @@ class ReturnCertifier:
             return [_failed(n, "no forward-invariant box of the safety law fits the safe box "
                                "under the current bound") for _ in range(n_box)]
         r_inv = inv[0] if terminal else None
-        # periodic roll: certify the box shifted by the multiple of 2 pi nearest its centre
+        # periodic components (the quadrotor's roll): certify the box shifted by the
+        # multiple of the period nearest its centre
         shift = np.zeros((n_box, n))
-        shift[:, 4] = 2 * np.pi * np.round(0.5 * (lo[:, 4] + hi[:, 4]) / (2 * np.pi))
+        for i, period in getattr(self.safety, "periodic", ()):
+            shift[:, i] = period * np.round(0.5 * (lo[:, i] + hi[:, i]) / period)
         xlo0, xhi0 = lo - shift, hi - shift
         c = 0.5 * (xlo0 + xhi0) - self.x_e
         r = 0.5 * (xhi0 - xlo0)
@@ -607,9 +611,11 @@ class ReturnCertifier:
             ia = np.flatnonzero(active)
             zl, zh = zlo[ia], zhi[ia]
             a0, b0, *_ = self._slopes(bound, zl, zh, zero[ia], zero[ia], 0.0)
-            spread = b0 - a0
-            a = a0 - 0.5 * np.abs(spread) - 0.1 * np.abs(a0) - 1e-6
-            b = b0 + 0.5 * np.abs(spread) + 0.1 * np.abs(b0) + 1e-6
+            # widened by half the rate at which the box grows (none when it shrinks:
+            # faces moving towards each other need no margin beyond the 10 %)
+            spread = np.maximum(b0 - a0, 0.0)
+            a = a0 - 0.5 * spread - 0.1 * np.abs(a0) - 1e-6
+            b = b0 + 0.5 * spread + 0.1 * np.abs(b0) + 1e-6
             # first guess: the slopes on the start box, widened; verified and grown below
             ok = np.zeros(len(ia), bool)
             fa, fb = a.copy(), b.copy()
@@ -639,6 +645,22 @@ class ReturnCertifier:
             f_elo[tight], f_ehi[tight] = elo2[tight], ehi2[tight]
             f_xlo[tight], f_xhi[tight] = xlo2[tight], xhi2[tight]
             f_valid[tight] = valid2[tight]
+            # Faces that move towards each other (a contracting box) overshoot: the bound
+            # over the band a face sweeps falls as the slope grows, so the bounds gl of
+            # valid slopes verify slopes beyond the best valid ones and gl2 = bound(gl)
+            # falls back below them. gl2 is then tried as a whole, verified again.
+            rest = np.flatnonzero(ok & ~tight)
+            if len(rest):
+                gl3, gu3, elo3, ehi3, xlo3, xhi3, valid3 = self._slopes(
+                    bound, zl[rest], zh[rest], gl2[rest], gu2[rest], tau)
+                good = (np.all(gl3 >= gl2[rest], axis=1) & np.all(gu3 <= gu2[rest], axis=1)
+                        & np.all(gl2[rest] >= fa[rest], axis=1)
+                        & np.all(gu2[rest] <= fb[rest], axis=1))
+                g = rest[good]
+                fa[g], fb[g] = gl2[g], gu2[g]
+                f_elo[g], f_ehi[g] = elo3[good], ehi3[good]
+                f_xlo[g], f_xhi[g] = xlo3[good], xhi3[good]
+                f_valid[g] = valid3[good]
             nlo = zl + tau * fa
             nhi = zh + tau * fb
             bad_inv = np.any(nlo > nhi, axis=1)
@@ -648,7 +670,7 @@ class ReturnCertifier:
             for j in np.flatnonzero(fail):
                 reason[ia[j]] = (
                     "no enclosure verified for a return sub-step" if not ok[j] else
-                    "the return leaves the law's domain (|theta| >= 1.4 rad or an input "
+                    "the return leaves the law's domain (its model's domain, or an input "
                     "leaves U)" if not f_valid[j] else
                     "the return tube inverted" if bad_inv[j] else
                     f"the return tube meets an unsafe box at t = {(k + 1) * tau:.2f} s"

@@ -13,6 +13,18 @@ states and the current disturbance bound, that the closed loop under ``pi_safe``
 every unsafe box for all future time. Each controller here carries what its certificate
 needs: :class:`QuadReturn` a closed-loop model whose box Jacobian is enclosed by interval
 arithmetic (:mod:`safemm.interval`), :class:`Brake` a stopping-distance bound.
+
+A feedback law of any system is certifiable when it has (as :class:`QuadReturn` does):
+
+- ``law(x, ops) -> (u_1, ..., u_m)`` and ``closed_loop(x, w, ops) -> x'``, written once
+  against an ``ops`` namespace (:data:`~safemm.interval.NUMPY_OPS` for points,
+  :data:`~safemm.interval.DUAL_OPS` for boxes) with ``x``, ``w`` sequences of components;
+- ``equilibrium`` (the state it holds, ``(n,)``) and ``w_nominal`` (the disturbance it is
+  designed around, ``(p,)``), ``hold = "continuous"`` and ``sample_dt`` (s, the period at
+  which the plant samples it; 0 for a continuous law);
+- optionally ``coordinates()`` (``T`` of the error coordinates ``z = T (x - x_e)``),
+  ``state_scale`` (typical size of each state), ``domain(lo, hi)`` (boxes on which
+  ``closed_loop`` is the closed loop) and ``periodic`` (``(index, period)`` pairs).
 """
 
 from __future__ import annotations
@@ -177,6 +189,21 @@ class QuadReturn:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"QuadReturn.{name} must be positive and finite, got {v!r}")
+
+    periodic: tuple = ((4, 2 * np.pi),)
+    """Periodic state components ``(index, period)``: the roll (the certificate shifts a
+    box by the period nearest its centre)."""
+
+    @property
+    def w_nominal(self) -> np.ndarray:
+        """The disturbance the law is designed around: the wind feed-forward (m/s^2)."""
+        return np.asarray(self.wind_ff, float)
+
+    def domain(self, lo, hi) -> np.ndarray:
+        """Where :meth:`closed_loop` is the closed loop, over boxes ``[lo, hi]``
+        (``(N, 6)``): ``|theta| < 1.4`` (the thrust's ``1 / cos(theta)``)."""
+        lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
+        return (lo[:, 4] > -1.4) & (hi[:, 4] < 1.4)
 
     @property
     def trim(self) -> float:

@@ -297,3 +297,68 @@ def test_mujoco_car_error_while_braking_scales_with_speed():
             assert np.all(dev[[0, 1, 3]] <= allowed[[0, 1, 3]]), (v0, x, dev, allowed)
             x = x_next
     plant.close()
+
+
+# -- a law of a user's own system ------------------------------------------------------------
+
+class _HoldStation:
+    """Station keeping of a declared double integrator with an unknown force ``c(p)``:
+    ``a = -k_p (p - p_ref) - k_d v - c_nominal``, inside ``U`` on the boxes certified."""
+
+    hold = "continuous"
+    sample_dt = 0.0
+
+    def __init__(self, p_ref, c_nominal, k_p=2.0, k_d=3.0):
+        self.p_ref, self.c_nominal, self.k_p, self.k_d = p_ref, c_nominal, k_p, k_d
+        self.equilibrium = np.array([p_ref, 0.0])
+        self.w_nominal = np.array([c_nominal])
+
+    def law(self, x, ops):
+        p, v = x
+        return ((p - self.p_ref) * (-self.k_p) + v * (-self.k_d) - self.c_nominal,)
+
+    def closed_loop(self, x, w, ops):
+        (a,) = self.law(x, ops)
+        return [x[1], a + w[0]]
+
+    def __call__(self, x):
+        return np.array([self.law(list(np.asarray(x, float)), NUMPY_OPS)[0]])
+
+
+def test_a_declared_system_with_its_own_law_is_certified_and_holds():
+    """The certificate is not the quadrotor's: a system declared with casadi and a law
+    written against the ``ops`` protocol (:mod:`safemm.safety`) get a certified return
+    whose boxes hold 200 Monte Carlo trajectories (bang-bang force inside the band, DOP853
+    on a fine grid), and a box that reaches an unsafe one is refused."""
+    declare = pytest.importorskip("safemm.declare").declare
+    system = declare(
+        "cart", states={"p": "m", "v": "m/s"}, inputs={"a": "m/s^2"},
+        unknowns={"c": ("m/s^2", ("p",))}, input_box=([-4.0], [4.0]),
+        f=lambda x, u, w: [x[1], u[0] + w[0]],
+    )
+    law = _HoldStation(p_ref=0.0, c_nominal=0.3)
+    bound = IntervalBound(np.array([0.25]), np.array([0.35]))
+    wall = Box([0.9, -np.inf], [1.2, np.inf])
+    start = Box([0.3, -0.3], [0.5, 0.0])
+    cert = certify_return(system, law, bound, start, unsafe=(wall,))
+    assert cert, cert.reason
+    assert not intersects_any(cert.enc_lo, cert.enc_hi, (wall,)).any()
+    rng = np.random.default_rng(5)
+    x0 = start.lo + rng.uniform(size=(200, 2)) * (start.hi - start.lo)
+    x0[:8] = np.where(rng.uniform(size=(8, 2)) < 0.5, start.lo, start.hi)
+    period = rng.uniform(0.1, 1.0, size=200)
+    t_end = float(cert.t[-1]) + 3.0
+    grid = np.linspace(0.0, t_end, 1201)
+    for j in range(200):
+        def rhs(t, x, j=j):
+            c = 0.35 if np.floor(t / period[j]) % 2 == 0 else 0.25
+            return [x[1], law(x)[0] + c]
+
+        sol = solve_ivp(rhs, (0.0, t_end), x0[j], method="DOP853", t_eval=grid,
+                        rtol=1e-10, atol=1e-12, max_step=0.01)
+        for t, x in zip(sol.t, sol.y.T):
+            lo, hi = cert.box_at(t)
+            assert np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9), (j, t, x, lo, hi)
+    near = Box([0.8, 0.3], [0.85, 0.4])  # moving towards the wall, inputs inside U
+    refused = certify_return(system, law, bound, near, unsafe=(wall,))
+    assert not refused and "unsafe" in refused.reason
