@@ -344,6 +344,12 @@ def summary_line(summary: dict) -> str:
     fallback = summary.get("fallback_steps", (modes or {}).get("fallback"))
     if fallback is not None:
         parts.append(f"fallback steps {fallback}")
+    uncertified = summary.get("uncertified_fallback_steps")
+    if uncertified:
+        parts.append(f"{uncertified} of them with no certified return (Assumption 1 assumed)")
+    outside = summary.get("outside_safe_steps")
+    if outside and uncertified:
+        parts.append(f"ended outside the safe box on {outside} steps")
     parts.append(f"unsafe entries {unsafe if unsafe is not None else 'n/a'}")
     band = summary.get("band_violations")
     parts.append(f"band violations {band if band is not None else 'n/a'}")

@@ -524,10 +524,12 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
     x = ep.plant.reset(np.array(scn.x0, float))
     records: list[StepRecord] = []
     summary = _summary(ep, records, reached=False, interrupted=False)
-    for lg in loggers:
-        lg.begin(ep.info, snap0)
     bar = _Progress(limit, progress)
+    begun = []  # every logger that started to begin is ended, whatever happens
     try:
+        for lg in loggers:
+            begun.append(lg)
+            lg.begin(ep.info, snap0)
         reached = bool(ep.info.goal.contains(x))
 
         def sd_fn(z):  # the GP's sigma at the box centres, eq. (22)
@@ -575,7 +577,7 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
         raise
     finally:
         bar.close()
-        for lg in loggers:
+        for lg in begun:
             try:
                 lg.end(summary)
             except Exception as exc:  # a failing logger must not hide the others

@@ -112,3 +112,13 @@ def test_a_safe_summary_line_prints_band_violations_and_fallback_steps():
     assert "planning median 50.0 ms" in line
     # keys the loop does not report yet are shown as such, not invented
     assert "band violations n/a" in summary_line({"scenario": "q", "plant": "ode", "steps": 1, "unsafe_entries": 0})
+
+
+def test_the_summary_line_says_when_the_fallback_ran_on_trust():
+    base = {"scenario": "q", "plant": "ode", "reached_goal": False, "safe": True, "steps": 100,
+            "unsafe_entries": 0, "fallback_steps": 73}
+    line = summary_line({**base, "uncertified_fallback_steps": 73, "outside_safe_steps": 70})
+    assert "73 of them with no certified return" in line
+    assert "ended outside the safe box on 70 steps" in line
+    certified = summary_line({**base, "uncertified_fallback_steps": 0, "outside_safe_steps": 12})
+    assert "no certified return" not in certified and "outside the safe box" not in certified

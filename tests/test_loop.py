@@ -199,3 +199,30 @@ def test_the_bound_is_rebuilt_exactly_when_the_gp_changes(monkeypatch):
     assert built == sorted(set(built))
     changes = sum(a != b for a, b in zip([sizes[0], *sizes], sizes))  # kept-count changes
     assert changes + 1 <= len(built) < 1 + s["steps"]  # some steps skipped, none missed
+
+
+def test_an_interrupt_while_the_loggers_begin_still_ends_them():
+    """Ctrl-C during a logger's ``begin`` (the run's first moments) still ends every
+    logger that started, with an interrupted summary, so no file is left without one."""
+    calls = []
+
+    class Probe:
+        def __init__(self, name, fail=False):
+            self.name, self.fail = name, fail
+
+        def begin(self, info, gp):
+            calls.append((self.name, "begin"))
+            if self.fail:
+                raise KeyboardInterrupt
+
+        def log_step(self, record, gp):
+            calls.append((self.name, "step"))
+
+        def end(self, summary):
+            calls.append((self.name, "end", summary["interrupted"]))
+
+    scn = load_scenario("car_paper")
+    with pytest.raises(KeyboardInterrupt):
+        run_scenario(scn, loggers=[Probe("a"), Probe("b", fail=True), Probe("c")],
+                     steps=3, progress=False)
+    assert calls == [("a", "begin"), ("b", "begin"), ("a", "end", True), ("b", "end", True)]
