@@ -187,8 +187,13 @@ def _table_cells(domain: Box, cells) -> tuple[int, ...]:
 
 
 def make_truth(name: str, seed: int | None = None):
-    """The ground truth named by a scenario (None for ``"scene"``: the MJCF embodies it)."""
+    """The ground truth named by a scenario (None for ``"scene"``: the MJCF embodies it);
+    a user truth ``"file.py:attr"`` / ``"module:attr"`` is that callable."""
     from safemm.plants import RandomWind, ReferenceWind, reference_ice
+    from safemm.scenario import is_user_spec, load_user_object
+
+    if is_user_spec(name):
+        return load_user_object(name, "truth")
 
     if name == "reference_ice":
         return reference_ice()
@@ -210,7 +215,7 @@ def make_scenario_plant(scn, system):
 
         truth = truth_from_data(scn.truth_data, q=len(system.gp_inputs), p=system.p)
         return plant_with_truth(scn, system, truth)
-    kw = {"system": system} if scn.plant == "ode" else {}
+    kw = {"system": system} if scn.plant == "ode" or system.name not in ("car", "quadrotor") else {}
     if scn.plant == "ode" and system.name == "quadrotor":
         kw["policy_dt"] = ODE_POLICY_DT
     return make_plant(
@@ -229,7 +234,8 @@ def build_episode(scn, *, plant=None) -> Episode:
     from safemm.gp import GPLearner
 
     system = scn.system_obj()
-    if plant is None:
+    own_plant = plant is None
+    if own_plant:
         plant = make_scenario_plant(scn, system)
     g = scn.gp
     gp = GPLearner(
@@ -268,13 +274,13 @@ def build_episode(scn, *, plant=None) -> Episode:
         residual=_residual(scn),
         seed=scn.seed,
     )
-    safety = _make_safety(scn, system, gp, plant)
+    safety = _make_safety(scn, system, gp, plant, own_plant)
     certifier, start_cert, terminal_cert = _certification(scn, system, safety, gp, domain, planner)
     controller = SafeController(planner, safety, start_certificate=start_cert,
                                 terminal_certificate=terminal_cert)
-    plane = (0, 1) if system.name == "car" else (0, 2)
-    extra = ((2, 3),) if system.name == "car" else ((1, 3), (4, 5))
-    from safemm.scenario import scenario_to_dict
+    from safemm.scenario import scenario_to_dict, system_planes
+
+    plane, extra = system_planes(system)
 
     info = RunInfo(
         scenario=scn.name,
@@ -372,10 +378,28 @@ def _hover_target(scn, margin: float) -> np.ndarray:
     return pts[int(np.argmin(d0))]
 
 
-def _make_safety(scn, system, gp, plant):
-    """The scenario's safety controller, fixed for the whole run: the quadrotor's hover
-    target (``safety.target``, else :func:`_hover_target`) and its wind feed-forward,
-    the initial GP mean there."""
+def _make_safety(scn, system, gp, plant, own_plant=True):
+    """The scenario's safety controller, fixed for the whole run: a user's
+    (``safety.controller``, :func:`safemm.safety.user_safety`; an ODE plant built here
+    samples a feedback law every ``sample_dt``), or the built-in one: the quadrotor's
+    hover target (``safety.target``, else :func:`_hover_target`) and its wind
+    feed-forward, the initial GP mean there."""
+    if scn.safety.controller is not None:
+        from safemm.safety import user_safety
+        from safemm.scenario import load_user_object
+
+        obj = load_user_object(scn.safety.controller, "safety.controller")
+        safety = user_safety(obj, system, scn, gp)
+        if safety.hold == "continuous":
+            dt = float(safety.sample_dt)
+            if own_plant and hasattr(plant, "policy_dt"):
+                plant.policy_dt = dt
+            elif hasattr(plant, "dt") and dt > 0 and abs(plant.dt - dt) > 1e-9 * dt:
+                raise ValueError(
+                    f"safety.controller = {scn.safety.controller!r}: sample_dt = {dt:g} s, but "
+                    f"the plant samples the law every physics step of {plant.dt:g} s"
+                )
+        return safety
     if system.name != "quadrotor":
         return make_safety(system, scn.h, scn.input_box, scn.safe)
     s = scn.safety
@@ -522,7 +546,9 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
         raise ValueError(f"the step limit must be positive, got {limit}")
     gp, ctl = ep.gp, ep.controller
     x = ep.plant.reset(np.array(scn.x0, float))
-    records: list[StepRecord] = []
+    # what the summary needs of each step, not the records themselves (their plan tubes,
+    # paths and camera frames would make memory grow with the run)
+    records: list[_Tally] = []
     summary = _summary(ep, records, reached=False, interrupted=False)
     bar = _Progress(limit, progress)
     begun = []  # every logger that started to begin is ended, whatever happens
@@ -563,7 +589,7 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
                 bound = _bound_for(ep)
                 revision = gp.revision_
             rec = dataclasses.replace(rec, bound_time_s=time.perf_counter() - t_bound)
-            records.append(rec)
+            records.append(_Tally.of(rec))
             for lg in loggers:
                 lg.log_step(rec, snap)
             if on_step is not None:
@@ -694,7 +720,30 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> Ste
     )
 
 
-def _summary(ep: Episode, records: list[StepRecord], *, reached: bool, interrupted: bool) -> dict:
+@dataclass(frozen=True)
+class _Tally:
+    """The fields of a :class:`~safemm.records.StepRecord` that :func:`_summary` reads."""
+
+    k: int
+    mode: str
+    solver_status: str
+    solve_time_s: float
+    bound_time_s: float
+    unsafe_hit: bool
+    band_violation: bool
+    return_certified: bool | None
+    containment_checked: bool
+    contained: bool
+    x_next: np.ndarray
+
+    @classmethod
+    def of(cls, rec: StepRecord) -> _Tally:
+        return cls(rec.k, rec.mode, rec.solver_status, rec.solve_time_s, rec.bound_time_s,
+                   rec.unsafe_hit, rec.band_violation, rec.return_certified,
+                   rec.containment_checked, rec.contained, np.array(rec.x_next, float))
+
+
+def _summary(ep: Episode, records: list[_Tally], *, reached: bool, interrupted: bool) -> dict:
     solve = [r.solve_time_s for r in records if r.solver_status != "committed"]
     modes = {m: sum(r.mode == m for r in records) for m in ("goal", "explore", "fallback")}
     first_goal = next((r.k for r in records if r.mode == "goal"), None)

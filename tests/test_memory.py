@@ -148,3 +148,21 @@ def test_short_run_memory_and_rrd_grow_linearly(tmp_path):
     m = (a + b) // 2
     first, second = (size[m] - size[a]) / (m - a), (size[b] - size[m]) / (b - m)
     assert second <= 1.5 * first, size
+
+
+def test_the_loop_keeps_no_step_record_after_logging_it():
+    """The loop keeps only what its summary needs of each step: every record (with its
+    plan tube, plant path and camera frame) is garbage once the loggers and ``on_step``
+    have seen it, so a long run with frames does not grow by a frame per step."""
+    import weakref
+
+    refs, alive = [], []
+
+    def on_step(rec):
+        gc.collect()  # during the run: the earlier steps' arrays must already be garbage
+        alive.append(sum(r() is not None for r in refs[:-1]))
+        refs.append(weakref.ref(rec.plant_path))
+
+    s = run_scenario(load_scenario("car_paper"), steps=8, progress=False, on_step=on_step)
+    assert s["steps"] == len(refs) > 2
+    assert max(alive) == 0, alive
