@@ -726,6 +726,10 @@ class DeclaredSystem:
     ``"auto"``: natural for each output whose expression uses every state and unknown at
     most once (then the natural extension is the exact range up to rounding, Moore's
     theorem, and nothing is tighter), both otherwise."""
+    planes: tuple = ()
+    """Pairs of states (names or indices) that plots draw, the first as the scene (e.g.
+    ``(("x", "y"), ("vx", "vy"))``); empty: the first two states, then the rest in pairs
+    (:func:`safemm.scenario.system_planes`)."""
 
     gp_inputs: tuple[int, ...] = field(init=False)
     """Indices of the states feeding any unknown function (the GP's inputs, sorted); a
@@ -1204,6 +1208,7 @@ def declare(
     f: Callable,
     inclusion: str = "auto",
     params: object = None,
+    planes: Sequence = (),
 ) -> DeclaredSystem:
     """Declare a system of eq. (2) (a :class:`DeclaredSystem`).
 
@@ -1223,6 +1228,8 @@ def declare(
         See :attr:`DeclaredSystem.inclusion_mode`.
     params : object, optional
         Kept as :attr:`DeclaredSystem.params`.
+    planes : sequence of pairs of state names or indices, optional
+        :attr:`DeclaredSystem.planes`: the state pairs plots draw.
 
     Raises
     ------
@@ -1255,6 +1262,7 @@ def declare(
         dynamics=f,
         inclusion_mode=inclusion,
         params=params,
+        planes=tuple(tuple(p) for p in planes),
     )
 
 

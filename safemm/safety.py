@@ -37,7 +37,7 @@ from safemm.box import Box
 from safemm.interval import NUMPY_OPS
 from safemm.systems import System
 
-__all__ = ["Brake", "QuadReturn", "make_safety", "wrap_angle"]
+__all__ = ["Brake", "QuadReturn", "make_safety", "user_safety", "wrap_angle"]
 
 
 def wrap_angle(theta):
@@ -335,4 +335,94 @@ def make_safety(system: System, h: float, input_box: Box, safe: Box, *, wind_ff=
             raise ValueError(f"the hover target (y, z) = {tgt.tolist()} lies outside the safe box")
         return QuadReturn(tgt, input_box, system.params.a_g,
                           (float(wind_ff[0]), float(wind_ff[1])), sample_dt=float(sample_dt))
-    raise ValueError(f"no built-in safety controller for system {system.name!r}")
+    raise ValueError(
+        f"no built-in safety controller for system {system.name!r}; name one with "
+        "[safety] controller = 'path/to/file.py:attribute' (user_safety)"
+    )
+
+
+def user_safety(obj, system: System, scenario, gp, *, spec: str = "safety.controller"):
+    """A user's safety controller, checked against the system and the scenario.
+
+    Parameters
+    ----------
+    obj : object
+        A controller (it has a ``hold`` attribute) or a factory
+        ``f(system, scenario, gp) -> controller`` (anything callable without ``hold``).
+        A controller is a callable ``x (n,) -> u (m,)`` inside ``U`` with ``hold``:
+        ``"continuous"``, a feedback law the plant samples every ``sample_dt`` (s), which
+        the certificate needs in the protocol of this module's docstring (``law``,
+        ``closed_loop``, ``equilibrium``, ``w_nominal``, ...); or ``"step"``, an action
+        evaluated at the step start and held for ``h`` (certifiable only as a brake with
+        ``stopping``, otherwise it needs ``[safety] certify = false``).
+    system : System
+    scenario : Scenario
+    gp : GPLearner
+        The learner after its first observations (e.g. for a feed-forward).
+    spec : str
+        The scenario key naming ``obj``, for messages.
+
+    Raises
+    ------
+    TypeError
+        When ``obj`` is neither a controller nor a factory returning one.
+    ValueError
+        Naming the key, its value and the offending attribute, shape or value.
+    """
+    name = scenario.safety.controller or type(obj).__name__
+    where = f"{spec} = {name!r}"
+    if not (hasattr(obj, "hold") or callable(obj)):
+        raise TypeError(f"{where} is a {type(obj).__name__}: neither a controller (with a "
+                        "'hold' attribute) nor a factory f(system, scenario, gp)")
+    ctl = obj if hasattr(obj, "hold") else obj(system, scenario, gp)
+    hold = getattr(ctl, "hold", None)
+    if not callable(ctl) or hold not in ("step", "continuous"):
+        raise TypeError(
+            f"{where}: a safety controller is a callable x -> u with hold = 'step' or "
+            f"'continuous'; got a {type(ctl).__name__} with hold = {hold!r}"
+        )
+    n, m, p = system.n, system.m, system.p
+    u = np.asarray(ctl(np.asarray(scenario.x0, float)), float)
+    if u.shape != (m,):
+        raise ValueError(f"{where}: u = pi_safe(x0) has shape {u.shape}, the inputs ({m},)")
+    box = scenario.input_box
+    if not (np.all(np.isfinite(u)) and box.contains(u)):
+        raise ValueError(f"{where}: u = pi_safe(x0) = {u.tolist()} leaves the input box {box!r}")
+    if hold == "continuous":
+        dt = getattr(ctl, "sample_dt", None)
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (
+                np.isfinite(dt) and dt >= 0):
+            raise ValueError(f"{where}: sample_dt must be a finite number of seconds >= 0, "
+                             f"got {dt!r}")
+        if not dt > 0 and scenario.plant == "ode":
+            raise ValueError(f"{where}: sample_dt = {dt!r}: the ODE plant samples a law every "
+                             "sample_dt, which must be positive")
+    if not scenario.safety.certify:
+        return ctl
+    if hold == "step":
+        if not hasattr(ctl, "stopping"):
+            raise ValueError(
+                f"{where}: a step-held action is certified only as a brake (a stopping "
+                "bound); give a feedback law (hold = 'continuous', closed_loop, ...) or set "
+                "[safety] certify = false"
+            )
+        return ctl
+    missing = [a for a in ("law", "closed_loop", "equilibrium", "w_nominal")
+               if not hasattr(ctl, a)]
+    if missing:
+        raise ValueError(
+            f"{where}: the certificate needs {missing} of the law protocol "
+            "(safemm.safety); or set [safety] certify = false"
+        )
+    for attr, size in (("equilibrium", n), ("w_nominal", p)):
+        v = np.asarray(getattr(ctl, attr), float)
+        if v.shape != (size,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"{where}: {attr} has shape {v.shape}, needs ({size},) finite values")
+    xe = np.asarray(ctl.equilibrium, float)
+    if not scenario.safe.contains(xe):
+        raise ValueError(f"{where}: the equilibrium {xe.tolist()} lies outside the safe box")
+    xdot = np.asarray(ctl.closed_loop(list(xe), list(np.asarray(ctl.w_nominal, float)),
+                                      NUMPY_OPS), float)
+    if xdot.shape != (n,):
+        raise ValueError(f"{where}: closed_loop returned shape {xdot.shape}, the states ({n},)")
+    return ctl

@@ -27,8 +27,11 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import importlib
+import importlib.util
 import math
 import re
+import sys
 import tomllib
 import warnings
 from dataclasses import dataclass, field
@@ -62,6 +65,9 @@ __all__ = [
     "GP_BOUNDS",
     "INTEGRATORS",
     "EXPLORE_COSTS",
+    "is_user_spec",
+    "load_user_object",
+    "system_planes",
 ]
 
 PLANTS = ("mujoco", "ode")
@@ -96,6 +102,175 @@ class ScenarioError(ValueError):
 
 class ScenarioTypeError(ScenarioError, TypeError):
     """A scenario value of the wrong type."""
+
+
+# ---------------------------------------------------------------------------------------
+# User objects: "path/to/file.py:attribute" or "module:attribute"
+# ---------------------------------------------------------------------------------------
+
+_USER_MODULES: dict = {}
+"""Modules loaded from files, by (resolved path, modification time): a scenario's system,
+truth and safety controller from one file share one module (and one traced system)."""
+_USER_SYSTEMS: dict = {}
+"""User systems built so far, by (spec, parameters): ``system_obj()`` returns the same
+object on every call (declared systems compare by identity)."""
+
+
+def is_user_spec(value: Any) -> bool:
+    """Whether ``value`` names a user object (``"file.py:attr"`` or ``"module:attr"``)
+    rather than a built-in name (built-in names never hold a colon)."""
+    return isinstance(value, str) and ":" in value
+
+
+def _is_file_spec(where: str) -> bool:
+    return where.endswith(".py") or "/" in where or "\\" in where
+
+
+def resolve_spec(spec: str, base: Path | None) -> str:
+    """``spec`` with a relative file path taken from ``base`` (the scenario file's folder)
+    instead of the working directory; module specs are returned unchanged."""
+    where, _, attr = spec.rpartition(":")
+    if base is None or not _is_file_spec(where) or Path(where).expanduser().is_absolute():
+        return spec
+    return f"{(base / where).resolve()}:{attr}"
+
+
+def load_user_object(spec: Any, key: str) -> Any:
+    """The attribute named by ``spec`` (``"path/to/file.py:attr"`` or
+    ``"module:attr"``; a relative file path from the working directory).
+
+    Parameters
+    ----------
+    spec : str
+        The value of the scenario key.
+    key : str
+        The key path, for messages (``"system"``, ``"truth"``, ``"safety.controller"``).
+
+    Raises
+    ------
+    ScenarioError
+        For a malformed spec, a missing file or module, a module that fails to import, or
+        a missing attribute; the message names the key and the spec.
+    """
+    if not is_user_spec(spec):
+        raise ScenarioTypeError(
+            f"{key} = {spec!r} must name 'path/to/file.py:attribute' or 'module:attribute'"
+        )
+    where, _, attr = spec.rpartition(":")
+    if not where or not attr.isidentifier():
+        raise ScenarioError(
+            f"{key} = {spec!r} must name 'path/to/file.py:attribute' or 'module:attribute'"
+        )
+    if _is_file_spec(where):
+        path = Path(where).expanduser().resolve()
+        if not path.is_file():
+            raise ScenarioError(f"{key} = {spec!r}: no file {str(path)!r}")
+        cache = (str(path), path.stat().st_mtime_ns)
+        module = _USER_MODULES.get(cache)
+        if module is None:
+            stem = re.sub(r"\W", "_", path.stem)
+            name = f"safemm_user_{stem}_{abs(hash(cache)):x}"
+            loader = importlib.util.spec_from_file_location(name, path)
+            module = importlib.util.module_from_spec(loader)
+            sys.modules[name] = module  # dataclasses and pickling look modules up there
+            try:
+                loader.loader.exec_module(module)
+            except Exception as exc:
+                del sys.modules[name]
+                raise ScenarioError(
+                    f"{key} = {spec!r}: {path.name} failed to import: {type(exc).__name__}: {exc}"
+                ) from exc
+            _USER_MODULES[cache] = module
+    else:
+        try:
+            module = importlib.import_module(where)
+        except ImportError as exc:
+            raise ScenarioError(f"{key} = {spec!r}: cannot import {where!r} ({exc})") from exc
+    if not hasattr(module, attr):
+        public = sorted(k for k in vars(module) if not k.startswith("_"))
+        hint = difflib.get_close_matches(attr, public, n=1)
+        tip = f"did you mean {hint[0]!r}?" if hint else f"it has {public}"
+        raise ScenarioError(f"{key} = {spec!r}: {where!r} has no attribute {attr!r}; {tip}")
+    return getattr(module, attr)
+
+
+def _user_system(spec: str, params: dict) -> System:
+    """The user system named by ``spec``: a system object, or a callable returning one,
+    called with ``params`` as keywords."""
+    cache = (spec, tuple(sorted(params.items())))
+    if cache in _USER_SYSTEMS:
+        return _USER_SYSTEMS[cache]
+    obj = load_user_object(spec, "system")
+    if not isinstance(obj, System):
+        if not callable(obj):
+            raise ScenarioTypeError(
+                f"system = {spec!r} is a {type(obj).__name__}, not a system (declare one with "
+                "safemm.declare.declare) or a function returning one"
+            )
+        try:
+            obj = obj(**params)
+        except (TypeError, ValueError) as exc:
+            raise ScenarioError(
+                f"system = {spec!r} called with system_params {params!r} failed: {exc}"
+            ) from exc
+        if not isinstance(obj, System):
+            raise ScenarioTypeError(
+                f"system = {spec!r} returned a {type(obj).__name__}, not a system (declare "
+                "one with safemm.declare.declare)"
+            )
+    elif params:
+        raise ScenarioError(
+            f"system_params = {params!r}: system = {spec!r} is a system object, which takes "
+            "no parameters (name a function returning the system to pass some)"
+        )
+    _USER_SYSTEMS[cache] = obj
+    return obj
+
+
+def system_planes(system: System) -> tuple[tuple[int, int], tuple[tuple[int, int], ...]]:
+    """The plane plots draw and the further state pairs, ``(plane, extra_planes)``.
+
+    The car: (X, Y), then (psi, v); the quadrotor: (y, z), then (vy, vz), (theta,
+    omega). Any other system: its ``planes`` attribute (pairs of state indices or names,
+    the first drawn as the scene) when it has one, else the first two states and the rest
+    paired in order.
+
+    Raises
+    ------
+    ScenarioError
+        For ``planes`` that are not pairs of distinct states of the system.
+    """
+    if system.name in _PLANES and isinstance(system, tuple(SYSTEMS.values())):
+        plane = _PLANES[system.name]
+        return plane, ((2, 3),) if system.name == "car" else ((1, 3), (4, 5))
+    names, n = tuple(system.state_names), system.n
+    given = getattr(system, "planes", None)
+    if given is None or len(given) == 0:
+        if n < 2:
+            raise ScenarioError(f"{system.name}: plots need at least two states, it has {n}")
+        rest = list(range(2, n))
+        pairs = [tuple(rest[k : k + 2]) for k in range(0, len(rest) - 1, 2)]
+        if len(rest) % 2:
+            pairs.append((rest[-2], rest[-1]) if len(rest) > 1 else (0, rest[-1]))
+        return (0, 1), tuple(pairs)
+    out = []
+    for pair in given:
+        if isinstance(pair, str) or len(pair) != 2:
+            raise ScenarioError(f"{system.name}: planes = {given!r}: {pair!r} is not a pair of states")
+        idx = []
+        for s in pair:
+            if isinstance(s, str) and s in names:
+                idx.append(names.index(s))
+            elif isinstance(s, (int, np.integer)) and not isinstance(s, bool) and 0 <= s < n:
+                idx.append(int(s))
+            else:
+                raise ScenarioError(
+                    f"{system.name}: planes = {given!r}: {s!r} is not a state (states: {list(names)})"
+                )
+        if idx[0] == idx[1]:
+            raise ScenarioError(f"{system.name}: planes = {given!r}: {pair!r} repeats a state")
+        out.append((idx[0], idx[1]))
+    return out[0], tuple(out[1:])
 
 
 # ---------------------------------------------------------------------------------------
@@ -394,6 +569,11 @@ class SafetyConfig:
     library: bool = True
     """Keep the boxes certified so far and accept a plan whose final box lies inside one
     without certifying it again (reset after an out-of-band observation)."""
+    controller: str | None = None
+    """The safety controller, ``"path/to/file.py:attr"`` (relative to the scenario file)
+    or ``"module:attr"``: a controller object (it has a ``hold`` attribute) or a factory
+    ``f(system, scenario, gp) -> controller`` (:func:`safemm.safety.user_safety`). None:
+    the system's built-in controller."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.certify, bool) or not isinstance(self.library, bool):
@@ -413,6 +593,12 @@ class SafetyConfig:
                 "(at most 10000)"
             )
         object.__setattr__(self, "top", _int(self.top, "safety.top", 1))
+        if self.controller is not None and not is_user_spec(_str(self.controller,
+                                                                 "safety.controller")):
+            raise ScenarioError(
+                f"safety.controller = {self.controller!r} must name 'path/to/file.py:attribute' "
+                "or 'module:attribute'"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -494,9 +680,9 @@ class Scenario:
             s(self, name, _str(getattr(self, name), name))
         if not self.name:
             raise ScenarioError("name must not be empty")
-        s(self, "system", _str(self.system, "system", tuple(SYSTEMS)))
+        s(self, "system", _system_name(self.system))
         s(self, "plant", _str(self.plant, "plant", PLANTS))
-        s(self, "truth", _str(self.truth, "truth", TRUTHS))
+        s(self, "truth", _str(self.truth, "truth", None if is_user_spec(self.truth) else TRUTHS))
         if not isinstance(self.system_params, dict):
             raise ScenarioTypeError(
                 f"system_params must be a table, got {type(self.system_params).__name__}"
@@ -546,27 +732,45 @@ class Scenario:
 
     # -- derived helpers ----------------------------------------------------------------
     def system_obj(self) -> System:
-        """The system, ``make_system(system, **system_params)``."""
-        return make_system(self.system, **self.system_params)
+        """The system: ``make_system(system, **system_params)`` for a built-in, else the
+        user's (:func:`load_user_object`; the same object on every call)."""
+        return _make_system(self.system, self.system_params)
 
     @property
     def plane(self) -> tuple[int, int]:
-        """State indices of the plane plots draw: (X, Y) for the car, (y, z) for the
-        quadrotor."""
-        return _PLANES[self.system]
+        """State indices of the plane plots draw (:func:`system_planes`): (X, Y) for the
+        car, (y, z) for the quadrotor, a user system's first ``planes`` pair."""
+        return system_planes(self.system_obj())[0]
 
     @property
     def extra_planes(self) -> tuple[tuple[int, int], ...]:
-        """The remaining state indices paired for further plots (car: (psi, v);
-        quadrotor: (vy, vz), (theta, omega))."""
-        rest = [i for i in range(len(self.x0)) if i not in self.plane]
-        pairs = [tuple(rest[k : k + 2]) for k in range(0, len(rest) - 1, 2)]
-        if len(rest) % 2:
-            pairs.append((rest[-2], rest[-1]) if len(rest) > 1 else (self.plane[0], rest[-1]))
-        return tuple(pairs)
+        """The further state pairs plotted (car: (psi, v); quadrotor: (vy, vz), (theta,
+        omega); a user system's other ``planes``)."""
+        return system_planes(self.system_obj())[1]
+
+
+def _system_name(value: Any) -> str:
+    """A built-in system name or a user spec (``"file.py:attr"``, ``"module:attr"``)."""
+    if is_user_spec(value):
+        return _str(value, "system")
+    hint = "; a user system is named 'path/to/file.py:attribute' or 'module:attribute'"
+    try:
+        return _str(value, "system", tuple(SYSTEMS))
+    except ScenarioTypeError:
+        raise
+    except ScenarioError as exc:
+        raise ScenarioError(f"{exc}{hint}") from None
+
+
+def _make_system(system: str, params: dict) -> System:
+    if is_user_spec(system):
+        return _user_system(system, params)
+    return make_system(system, **params)
 
 
 def _system_params(system: str, params: dict) -> dict:
+    if is_user_spec(system):
+        return {k: _finite(v, f"system_params.{k}") for k, v in params.items()}
     known = [f.name for f in dataclasses.fields(_PARAMS[system])]
     out = {}
     for key, value in params.items():
@@ -612,6 +816,40 @@ def _uncovered_point(goal: Box, boxes: list[Box]) -> np.ndarray | None:
     return None
 
 
+def _check_user_truth(s: Scenario, system: System) -> None:
+    """A user truth: a callable ``z (k, q) -> w (k, p)``, finite on the GP domain."""
+    if system.name == "car" and s.plant == "mujoco":
+        raise ScenarioError(
+            f"truth = {s.truth!r}: the MuJoCo car's ground truth is its scene's friction "
+            "patches; use truth = 'scene' or 'data'"
+        )
+    fn = load_user_object(s.truth, "truth")
+    if not callable(fn):
+        raise ScenarioTypeError(
+            f"truth = {s.truth!r} is a {type(fn).__name__}, not a function z -> w"
+        )
+    q, p = len(system.gp_inputs), system.p
+    dom = s.gp.domain
+    z = np.stack([dom.center, dom.lo, dom.hi])
+    try:
+        w = np.asarray(fn(z), dtype=float)
+    except Exception as exc:
+        raise ScenarioError(
+            f"truth = {s.truth!r} failed on GP inputs of shape (3, {q}): "
+            f"{type(exc).__name__}: {exc}"
+        ) from exc
+    if w.size != 3 * p:
+        raise ScenarioError(
+            f"truth = {s.truth!r} returned shape {w.shape} for GP inputs of shape (3, {q}); "
+            f"expected (3, {p}) ({', '.join(system.disturbance_names)})"
+        )
+    if not np.all(np.isfinite(w)):
+        raise ScenarioError(
+            f"truth = {s.truth!r} is not finite on the GP domain's centre and corners: "
+            f"{w.reshape(3, p).tolist()}"
+        )
+
+
 def validate(s: Scenario) -> None:
     """Check a scenario's fields against each other and against its system.
 
@@ -632,6 +870,8 @@ def validate(s: Scenario) -> None:
     """
     try:
         system = s.system_obj()
+    except ScenarioError:
+        raise
     except (ValueError, TypeError) as exc:
         raise ScenarioError(f"system_params = {s.system_params!r} are invalid: {exc}") from exc
     n, m, names = system.n, system.m, system.state_names
@@ -736,8 +976,30 @@ def validate(s: Scenario) -> None:
             f"planner.residual has {len(s.planner.residual)} components, the state {n}"
         )
 
-    # plant, truth, scene
-    if (s.system, s.plant) not in _TRUTH_USE[s.truth]:
+    # plant, truth, scene, safety controller
+    user = is_user_spec(s.system) and system.name not in _PLANES
+    if s.safety.controller is not None:
+        ctl = load_user_object(s.safety.controller, "safety.controller")
+        if not callable(ctl):
+            raise ScenarioTypeError(
+                f"safety.controller = {s.safety.controller!r} is a {type(ctl).__name__}: "
+                "name a controller (callable x -> u with a 'hold') or a factory "
+                "f(system, scenario, gp) -> controller"
+            )
+    elif user:
+        raise ScenarioError(
+            f"system = {s.system!r} ({system.name}) has no built-in safety controller; name "
+            "one with [safety] controller = 'path/to/file.py:attribute'"
+        )
+    if is_user_spec(s.truth):
+        _check_user_truth(s, system)
+    elif user and s.truth != "data":
+        raise ScenarioError(
+            f"truth = {s.truth!r} is a built-in truth of the car or the quadrotor; the user "
+            f"system {s.system!r} needs truth = 'path/to/file.py:attribute' (a function "
+            "z -> w) or 'data'"
+        )
+    elif not user and (s.system, s.plant) not in _TRUTH_USE[s.truth]:
         ok = sorted(t for t, use in _TRUTH_USE.items() if (s.system, s.plant) in use)
         raise ScenarioError(
             f"truth = {s.truth!r} does not serve the {s.system} on the {s.plant!r} plant; "
@@ -796,7 +1058,8 @@ _GP_REQUIRED = ("sigma_f", "length_scale", "sigma_n", "domain_lo", "domain_hi")
 _GP_OPTIONAL = ("beta", "bound", "cells")
 _COST_REQUIRED = ("explore",)
 _COST_OPTIONAL = ("goal_dims", "explore_dims", "alpha", "altitude_index")
-_SAFETY_OPTIONAL = ("certify", "target", "margin", "tau", "t_max", "top", "library")
+_SAFETY_OPTIONAL = ("certify", "target", "margin", "tau", "t_max", "top", "library",
+                    "controller")
 _PLANNER_OPTIONAL = (
     "candidates", "iterations", "elite", "integrator", "residual", "polish_candidates",
     "polish_iterations",
@@ -877,13 +1140,15 @@ def scenario_from_dict(data: dict) -> Scenario:
         type or any check of :func:`validate`.
     """
     d = _table(data, "", _TOP_REQUIRED, _TOP_OPTIONAL)
-    system = _str(d["system"], "system", tuple(SYSTEMS))
+    system = _system_name(d["system"])
     params = d.get("system_params", {})
     if not isinstance(params, dict):
         raise ScenarioTypeError(f"system_params must be a table, got {type(params).__name__}")
     params = _system_params(system, params)
     try:
-        sys_obj = make_system(system, **params)
+        sys_obj = _make_system(system, params)
+    except ScenarioError:
+        raise
     except (ValueError, TypeError) as exc:
         raise ScenarioError(f"system_params = {params!r} are invalid: {exc}") from exc
     names, q = sys_obj.state_names, len(sys_obj.gp_inputs)
@@ -1033,6 +1298,7 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
     if isinstance(path_or_name, str) and path_or_name in builtin_scenarios():
         res = resources.files("safemm") / "scenarios" / f"{path_or_name}.toml"
         text, where = res.read_text(encoding="utf-8"), f"built-in scenario {path_or_name!r}"
+        base = None
     else:
         if not isinstance(path_or_name, (str, Path)):
             raise TypeError(
@@ -1048,10 +1314,16 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
                 f"built-in scenario of that name; built-ins: {names}{tip}"
             )
         text, where = path.read_text(encoding="utf-8"), str(path)
+        base = path.resolve().parent
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{where}: not valid TOML: {exc}") from exc
+    if base is not None:
+        # user objects named by a relative file path are taken from the scenario's folder
+        for table, key in ((data, "system"), (data, "truth"), (data.get("safety"), "controller")):
+            if isinstance(table, dict) and is_user_spec(table.get(key)):
+                table[key] = resolve_spec(table[key], base)
     try:
         return scenario_from_dict(data)
     except ScenarioError as exc:
