@@ -967,7 +967,7 @@ def validate(s: Scenario) -> None:
     # cost and planner
     _check_indices(s.cost.goal_dims, n, "cost.goal_dims")
     _check_indices(s.cost.explore_dims, n, "cost.explore_dims")
-    if s.cost.altitude_index >= n:
+    if s.cost.explore == "altitude" and s.cost.altitude_index >= n:
         raise ScenarioError(
             f"cost.altitude_index = {s.cost.altitude_index} is outside the state (n = {n})"
         )

@@ -150,7 +150,7 @@ class StationKeeping:
     """``d`` of the boat (1/s)."""
     c_ff: float = 0.0
     """Current feed-forward (m/s): the GP mean at ``y_r`` when the run starts."""
-    poles: tuple[float, float, float, float] = (0.6, 1.2, 0.6, 1.2)
+    poles: tuple[float, float, float, float] = (0.8, 1.6, 0.8, 1.6)
     """``p1, p2`` of the ``x`` and ``p3, p4`` of the ``y`` error dynamics (1/s)."""
     span: float = 2.0
     """Position error beyond which the position terms saturate (m)."""
