@@ -135,7 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("mcap", metavar="PATH.mcap")
     rp.add_argument("--rrd", metavar="OUT", help="write the recording to this .rrd file")
     rp.add_argument("--serve", action="store_true", help="serve a web viewer instead")
-    sub.add_parser("list", help="list the built-in scenarios")
+    ls = sub.add_parser("list", help="list the built-in scenarios with their system, plant and description")
+    ls.add_argument("--json", action="store_true", help="as JSON (name, system, plant, h, description)")
     lp = sub.add_parser("layout", help="print the path of a system's Foxglove layout (import it in Foxglove)")
     lp.add_argument("system", metavar="SYSTEM", help="car, quadrotor (or quad)")
     return parser
@@ -366,7 +367,10 @@ def summary_line(summary: dict) -> str:
     return f"{head}: " + "; ".join(parts)
 
 
-def _print_summary(summary: dict, stream=None) -> None:
+def _print_summary(summary: dict, stream=None, table: bool = False) -> None:
+    """The summary table (``table``), then the one-line summary, always the last line."""
+    if table:
+        print(summary_table(summary), file=stream or sys.stdout)
     print(summary_line(summary), file=stream or sys.stdout)
 
 
@@ -480,7 +484,7 @@ def _run(args: argparse.Namespace, scn, reserved: list[Path]) -> int:
     if summary is None:
         summary = tap.summary if tap.summary is not None else counts.summary(scn)
         summary["interrupted"] = True
-    _print_summary(summary, text_out)
+    _print_summary(summary, text_out, table=True)
     if args.summary_json:
         text = json.dumps(summary, indent=2) + "\n"
         if to_stdout:
@@ -601,8 +605,60 @@ def _guarded(command) -> int:
         return EXIT_BAD_INPUT
     except _Terminated:  # outside the run (which handles its own): before or after it
         return EXIT_TERMINATED
+    except BrokenPipeError:  # `safemm list | head`: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
+
+
+def list_command(args: argparse.Namespace) -> int:
+    """``safemm list``: the built-in scenarios, one per line (name, system, plant, h,
+    description), or as JSON with ``--json``."""
+    from safemm.scenario import builtin_scenarios, load_scenario
+
+    rows = []
+    for name in builtin_scenarios():
+        scn = load_scenario(name)
+        rows.append({"name": name, "system": scn.system if isinstance(scn.system, str) else str(scn.system),
+                     "plant": scn.plant, "h": scn.h, "description": scn.description})
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    width = max(len(r["name"]) for r in rows)
+    sys_w = max(len(r["system"]) for r in rows)
+    for r in rows:
+        print(f"{r['name']:<{width}}  {r['system']:<{sys_w}}  {r['plant']:<6}  h={r['h']:g} s  "
+              f"{r['description']}")
+    return 0
+
+
+def summary_table(summary: dict) -> str:
+    """The main figures of a run's summary as an aligned two-column table (printed before
+    the one-line summary): outcome, safety, modes, the safety net, planning times."""
+    ms = _ms(summary) if "solve_time_s" in summary else None
+    cont = summary.get("containment") or {}
+    modes = summary.get("modes") or {}
+    rows = [
+        ("outcome", "INTERRUPTED" if summary.get("interrupted") else
+         "goal reached" if summary.get("reached_goal") else "goal not reached"),
+        ("steps", summary.get("steps", "?")),
+        ("safe", "yes" if summary_safe(summary) else
+         f"NO ({summary.get('unsafe_entries', '?')} unsafe entries)"),
+        ("modes goal / explore / fallback",
+         f"{modes.get('goal', '?')} / {modes.get('explore', '?')} / {modes.get('fallback', '?')}"),
+        ("return certified on", f"{summary.get('return_certified_steps', 'n/a')} steps"),
+        ("fallback without a certified return",
+         f"{summary.get('uncertified_fallback_steps', 'n/a')} steps"),
+        ("containment violations / checked",
+         f"{cont.get('violations', '?')} / {cont.get('checked', '?')}"),
+        ("band violations", summary.get("band_violations", "n/a")),
+    ]
+    if ms is not None:
+        rows.append(("planning median / p95 / max",
+                     f"{ms['median']:.1f} / {ms['p95']:.1f} / {ms['max']:.1f} ms"))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -625,10 +681,7 @@ def main(argv: list[str] | None = None) -> int:
 
             print(layout_path(args.system))
             return 0
-        from safemm.scenario import builtin_scenarios
-
-        print("\n".join(builtin_scenarios()))
-        return 0
+        return list_command(args)
 
     return _guarded(command)
 

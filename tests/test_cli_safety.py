@@ -122,3 +122,43 @@ def test_the_summary_line_says_when_the_fallback_ran_on_trust():
     assert "ended outside the safe box on 70 steps" in line
     certified = summary_line({**base, "uncertified_fallback_steps": 0, "outside_safe_steps": 12})
     assert "no certified return" not in certified and "outside the safe box" not in certified
+
+
+def test_list_shows_system_plant_and_description_and_json():
+    import json
+    import subprocess
+    import sys
+
+    from safemm.scenario import builtin_scenarios
+
+    cmd = [sys.executable, "-m", "safemm.cli", "list"]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.splitlines()
+    assert [line.split()[0] for line in out] == builtin_scenarios()
+    assert any("quadrotor" in line and "mujoco" in line and "MuJoCo" in line for line in out)
+    rows = json.loads(subprocess.run(cmd + ["--json"], capture_output=True, text=True,
+                                     check=True).stdout)
+    assert [r["name"] for r in rows] == builtin_scenarios()
+    assert all(r["description"] and r["h"] > 0 and r["plant"] in ("ode", "mujoco") for r in rows)
+    # a reader that leaves early is not an error
+    p = subprocess.run(f"{sys.executable} -m safemm.cli list --json | head -c 10", shell=True,
+                       capture_output=True, text=True)
+    assert "Traceback" not in p.stderr
+
+
+def test_summary_table_is_readable_and_honest():
+    from safemm.cli import summary_table
+
+    table = summary_table({"scenario": "q", "plant": "ode", "reached_goal": True, "safe": False,
+                           "steps": 40, "unsafe_entries": 2, "modes": {"goal": 3, "explore": 30,
+                                                                       "fallback": 7},
+                           "return_certified_steps": 0, "uncertified_fallback_steps": 7,
+                           "containment": {"checked": 40, "violations": 0},
+                           "band_violations": 1,
+                           "solve_time_s": {"median": 0.0123, "p95": 0.05, "max": 0.1}})
+    import re
+
+    lines = table.splitlines()
+    starts = {re.match(r"  (\S+(?: \S+)*)\s{2,}(\S)", line).start(2) for line in lines}
+    assert len(lines) == 9 and len(starts) == 1  # one aligned value column
+    assert "NO (2 unsafe entries)" in table and "3 / 30 / 7" in table
+    assert "12.3 / 50.0 / 100.0 ms" in table and "7 steps" in table
