@@ -1040,6 +1040,39 @@ def validate(s: Scenario) -> None:
                 f"h = {s.h!r} is not a whole multiple of physics_dt = {s.physics_dt!r} "
                 f"(ratio {ratio!r})"
             )
+    _check_sizes(s, system)
+
+
+MAX_H = 3600.0
+"""Longest control step accepted (s): beyond it the sub-step arithmetic overflows."""
+MAX_TUBE_BYTES = 2 << 30
+"""Largest batch of tubes a search may hold (bytes): ``candidates x (horizon x substeps
++ 1) x n`` lower and upper corners and enclosures, in float64."""
+MAX_TABLE_CELLS = 10_000_000
+"""Most cells of the GP bound's tables (the product of ``gp.cells``)."""
+
+
+def _check_sizes(s: Scenario, system) -> None:
+    """Sizes a run can hold: ``h`` at most :data:`MAX_H`, the search's tubes at most
+    :data:`MAX_TUBE_BYTES`, the GP tables at most :data:`MAX_TABLE_CELLS` cells (errors
+    naming the values, instead of an overflow, a hang or a MemoryError mid-run)."""
+    if s.h > MAX_H:
+        raise ScenarioError(f"h = {s.h!r} s is longer than {MAX_H:g} s; the control step "
+                            "must be a physical time")
+    batch = max(s.planner.candidates, s.planner.polish_candidates)
+    nodes = s.horizon * s.substeps + 1
+    need = 4 * batch * nodes * system.n * 8
+    if need > MAX_TUBE_BYTES:
+        raise ScenarioError(
+            f"horizon = {s.horizon}, substeps = {s.substeps} and {batch} candidates need "
+            f"{need / 2**30:.1f} GiB of tubes per search (at most {MAX_TUBE_BYTES / 2**30:g} "
+            "GiB); lower horizon, substeps or planner.candidates / polish_candidates"
+        )
+    if s.gp.cells is not None and math.prod(s.gp.cells) > MAX_TABLE_CELLS:
+        raise ScenarioError(
+            f"gp.cells = {list(s.gp.cells)} makes {math.prod(s.gp.cells):,} table cells (at "
+            f"most {MAX_TABLE_CELLS:,})"
+        )
 
 
 # ---------------------------------------------------------------------------------------

@@ -555,3 +555,23 @@ def test_unsafe_box_without_dims_is_full_dimensional(tmp_path):
     s = _load(tmp_path, _edit("quad_paper", (None, extra)))
     assert s.unsafe[-1] == Box([3, -1, 12, -1, -PI, -1], [4, 1, 13, 1, PI, 1])
     assert scenario_to_dict(s)["unsafe"][-1]["dims"] == [0, 1, 2, 3, 4, 5]
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"h": 1e300}, r"h = 1e\+300 s is longer than 3600 s"),
+    ({"horizon": 100_000}, r"horizon = 100000, substeps = 8 and 1024 candidates need 146\.5 GiB"),
+    ({"substeps": 50_000}, r"substeps = 50000 .* GiB of tubes"),
+])
+def test_sizes_a_run_cannot_hold_are_refused_up_front(change, match):
+    """A control step beyond an hour, or a search whose tubes would not fit in memory, is
+    an error naming the values when the scenario loads, not an overflow, a hang or a
+    MemoryError during the run."""
+    scn = load_scenario("quad_paper")
+    with pytest.raises(ScenarioError, match=match):
+        validate(dataclasses.replace(scn, **change))
+
+
+def test_gp_tables_of_too_many_cells_are_refused():
+    scn = load_scenario("car_paper")
+    with pytest.raises(ScenarioError, match=r"gp\.cells = \[5000, 5000\] makes 25,000,000"):
+        validate(dataclasses.replace(scn, gp=dataclasses.replace(scn.gp, cells=(5000, 5000))))
