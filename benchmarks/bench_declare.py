@@ -8,11 +8,17 @@
 3. Reachable tubes of the paper scenarios (1 and 1,024 sequences, certified GP bound on
    cell tables): declared (numpy tape) vs hand-derived numpy vs the compiled twin, and
    the final-box widths of declared over hand-derived.
+4. Generated vs hand-written compiled kernels (safemm.codegen vs safemm._kernels, SoA
+   layout, 1 thread): us per sequence at 1 and 1,024 sequences, median and best of the
+   repeats, the two timed alternately in the same run; whether the generated tubes are
+   the declared system's numpy tubes bit for bit, and their final widths over the
+   hand-written kernel's. ``--generated-only`` runs this part alone.
 """
 
 import argparse
 import time
 
+import numba
 import numpy as np
 from threadpoolctl import threadpool_limits
 
@@ -73,10 +79,62 @@ def widths(hand, declared, rng, n_box=4000):
                       for i in range(hand.n)]))
 
 
+def _alternate(fns, repeats):
+    """Median and best time of each of ``fns`` (a dict), timed alternately."""
+    for fn in fns.values():
+        fn()
+    ts = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t0)
+    return {k: (float(np.median(t)), float(np.min(t))) for k, t in ts.items()}
+
+
+def generated(repeats):
+    numba.set_num_threads(1)
+    pairs = {"quad_paper": declare_quadrotor, "car_paper": declare_car}
+    print("4. generated vs hand-written compiled kernel (SoA, 1 thread), us/sequence: "
+          f"median (best) of {repeats}")
+    print(f"{'system':<10} {'N':>5} {'hand-written':>16} {'generated':>16} {'x median':>9} "
+          f"{'x best':>7}")
+    for name, make in pairs.items():
+        scn, hand, table, U = _setup(name)
+        declared = make(hand.params)
+        x0 = Box.point(scn.x0)
+        for n in (1, 1024):
+            u = U[:n]
+            t = _alternate({
+                s: (lambda s=s: reach_tube(s, table, x0, u, scn.h, scn.substeps,
+                                           backend="compiled"))
+                for s in (hand, declared)}, repeats)
+            (th, bh), (tg, bg) = t[hand], t[declared]
+            print(f"{hand.name:<10} {n:>5} {th / n * 1e6:>7.2f} ({bh / n * 1e6:>6.2f}) "
+                  f"{tg / n * 1e6:>7.2f} ({bg / n * 1e6:>6.2f}) {tg / th:>9.2f} {bg / bh:>7.2f}")
+        a = reach_tube(declared, table, x0, U, scn.h, scn.substeps, backend="numpy")
+        g = reach_tube(declared, table, x0, U, scn.h, scn.substeps, backend="compiled")
+        k = reach_tube(hand, table, x0, U, scn.h, scn.substeps, backend="compiled")
+        same = all(np.array_equal(getattr(a, f), getattr(g, f))
+                   for f in ("lo", "hi", "enc_lo", "enc_hi", "certified"))
+        ok = g.certified & k.certified
+        wg, wk = (g.hi - g.lo)[ok, -1], (k.hi - k.lo)[ok, -1]
+        rel = np.where(wk > 0, wg / np.where(wk > 0, wk, 1.0), 1.0)
+        print(f"{'':<10} generated = declared numpy tube bit for bit: {same}; final width "
+              f"generated / hand-written: max {np.max(rel) - 1:+.2e}, min {np.min(rel) - 1:+.2e}"
+              f" (relative); certified {int(g.certified.sum())} / {int(k.certified.sum())} "
+              "of 1024")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--generated-only", action="store_true",
+                    help="only part 4 (generated vs hand-written kernels)")
     args = ap.parse_args()
+    if args.generated_only:
+        generated(args.repeats)
+        return
     rng = np.random.default_rng(0)
     pairs = {"car_paper": declare_car, "quad_paper": declare_quadrotor}
     print("1. inclusion width / hand-derived width, per state (median; max; centred median)")
@@ -128,6 +186,8 @@ def main() -> None:
         print(f"{'':<9} {hand.name:<10} final width declared / hand: max "
               f"{np.max(rel):.12f}, min {np.min(rel):.12f}; certified {int(a.certified.sum())} "
               f"/ {int(b.certified.sum())} of 256")
+    print()
+    generated(args.repeats)
 
 
 if __name__ == "__main__":

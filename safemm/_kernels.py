@@ -203,7 +203,7 @@ def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter, gu
             for i in range(n):
                 clo[i] = lo0[i] + tau * min(slo[i], 0.0)
                 chi[i] = hi0[i] + tau * max(shi[i], 0.0)
-                if clo[i] < elo[i] or chi[i] > ehi[i]:
+                if not (clo[i] >= elo[i] and chi[i] <= ehi[i]):
                     ok = False
             if ok:
                 break
@@ -225,7 +225,7 @@ def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter, gu
                 for i in range(n):
                     clo[i] = lo0[i] + tau * min(slo[i], 0.0)
                     chi[i] = hi0[i] + tau * max(shi[i], 0.0)
-                    if clo[i] < elo[i] or chi[i] > ehi[i]:
+                    if not (clo[i] >= elo[i] and chi[i] <= ehi[i]):
                         ok = False
                 if not ok:
                     break
@@ -320,221 +320,263 @@ def _bound_soa(q, origin, top, cell, cells, tmin, tmax, flo, fhi, zlo, zhi, wlo,
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _emb_soa(code, prm, gpi, tab1, tab2, lo, hi, ub, beta, cb, res, slo, shi, zlo, zhi, wlo,
-             whi, ia, ib, ik, inb):
-    """:func:`_emb` for every lane of a block, the same operations per lane (``beta`` and
-    ``cb = sin(beta) / l_r`` of the car depend on the input only and are computed once per
-    input, by the same expressions)."""
-    origin, top, cell, cells, flo, fhi = tab1
-    tmin1, tmax1 = tab2
-    for i in range(gpi.shape[0]):
-        g = gpi[i]
-        for lane in range(BLOCK):
-            zlo[i, lane] = lo[g, lane]
-            zhi[i, lane] = hi[g, lane]
-    _bound_soa(gpi.shape[0], origin, top, cell, cells, tmin1, tmax1, flo, fhi, zlo, zhi, wlo, whi,
-               ia, ib, ik, inb)
-    if code == CAR:
-        for lane in range(BLOCK):
-            a = lo[2, lane] + beta[lane]
-            b = hi[2, lane] + beta[lane]
-            ca = math.cos(a)
-            cbb = math.cos(b)
-            sa = math.sin(a)
-            sb = math.sin(b)
-            cmin = -1.0 if _has(a, b, math.pi) else min(ca, cbb)
-            cmax = 1.0 if _has(a, b, 0.0) else max(ca, cbb)
-            smin = -1.0 if _has(a, b, -_HALF_PI) else min(sa, sb)
-            smax = 1.0 if _has(a, b, _HALF_PI) else max(sa, sb)
-            v0 = lo[3, lane]
-            v1 = hi[3, lane]
-            p1, p2, p3, p4 = v0 * cmin, v1 * cmin, v0 * cmax, v1 * cmax
-            slo[0, lane] = min(min(p1, p2), min(p3, p4)) - res[0]
-            shi[0, lane] = max(max(p1, p2), max(p3, p4)) + res[0]
-            p1, p2, p3, p4 = v0 * smin, v1 * smin, v0 * smax, v1 * smax
-            slo[1, lane] = min(min(p1, p2), min(p3, p4)) - res[1]
-            shi[1, lane] = max(max(p1, p2), max(p3, p4)) + res[1]
-            c = cb[lane]
-            cv0 = c * v0
-            cv1 = c * v1
-            pos = c >= 0.0
-            slo[2, lane] = (cv0 if pos else cv1) - res[2]
-            shi[2, lane] = (cv1 if pos else cv0) + res[2]
-            u0 = ub[0, lane]
-            q1 = (1.0 - whi[0, lane]) * u0
-            q2 = (1.0 - wlo[0, lane]) * u0
-            slo[3, lane] = min(q1, q2) - res[3]
-            shi[3, lane] = max(q1, q2) + res[3]
-    else:
-        a_g = prm[0]
-        for lane in range(BLOCK):
-            a = lo[4, lane]
-            b = hi[4, lane]
-            ca = math.cos(a)
-            cbb = math.cos(b)
-            sa = math.sin(a)
-            sb = math.sin(b)
-            smin = -1.0 if _has(a, b, -_HALF_PI) else min(sa, sb)
-            smax = 1.0 if _has(a, b, _HALF_PI) else max(sa, sb)
-            cmin = -1.0 if _has(a, b, math.pi) else min(ca, cbb)
-            cmax = 1.0 if _has(a, b, 0.0) else max(ca, cbb)
-            u1 = ub[0, lane]
-            slo[0, lane] = lo[1, lane] - res[0]
-            shi[0, lane] = hi[1, lane] + res[0]
-            slo[1, lane] = (-max(u1 * smax, u1 * smin) + wlo[0, lane]) - res[1]
-            shi[1, lane] = (-min(u1 * smin, u1 * smax) + whi[0, lane]) + res[1]
-            slo[2, lane] = lo[3, lane] - res[2]
-            shi[2, lane] = hi[3, lane] + res[2]
-            slo[3, lane] = (min(u1 * cmin, u1 * cmax) - a_g + wlo[1, lane]) - res[3]
-            shi[3, lane] = (max(u1 * cmax, u1 * cmin) - a_g + whi[1, lane]) + res[3]
-            slo[4, lane] = lo[5, lane] - res[4]
-            shi[4, lane] = hi[5, lane] + res[4]
-            slo[5, lane] = ub[1, lane] - res[5]
-            shi[5, lane] = ub[1, lane] + res[5]
-
-
-@njit(cache=True, error_model="numpy")
-def _block(s0, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter, guess_pad,
-           contractions, out_lo, out_hi, enc_lo, enc_hi, cert):
-    """Certified rollout of sequences ``s0 .. s0 + BLOCK - 1`` at once: :func:`_one` per
-    lane, with the lane loop innermost and per-lane masks in place of its branches. A lane
-    that has verified keeps its enclosure, so re-evaluating it while other lanes iterate
-    gives the same slopes; a lane that fails is frozen at its last box (with zero slopes)
-    so that it only ever evaluates finite boxes. Lanes past the last sequence repeat it
-    and are not written."""
-    N, D, m = U.shape
-    n = x0lo.shape[0]
-    p = tab1[4].shape[0]
-    lanes = min(BLOCK, N - s0)
-    xlo = np.empty((n, BLOCK))
-    xhi = np.empty((n, BLOCK))
-    slo = np.empty((n, BLOCK))
-    shi = np.empty((n, BLOCK))
-    elo = np.empty((n, BLOCK))
-    ehi = np.empty((n, BLOCK))
-    clo = np.empty((n, BLOCK))
-    chi = np.empty((n, BLOCK))
-    zlo = np.empty((2, BLOCK))
-    zhi = np.empty((2, BLOCK))
-    wlo = np.empty((p, BLOCK))
-    whi = np.empty((p, BLOCK))
-    ia = np.empty((2, BLOCK), np.int64)
-    ib = np.empty((2, BLOCK), np.int64)
-    ik = np.empty((2, BLOCK), np.int64)
-    inb = np.empty(BLOCK, np.bool_)
-    ub = np.empty((m, BLOCK))
-    beta = np.zeros(BLOCK)
-    cb = np.zeros(BLOCK)
-    alive = np.empty(BLOCK, np.bool_)
-    ok = np.empty(BLOCK, np.bool_)
-    seq = np.empty(BLOCK, np.int64)
+def _pre_car(prm, A, seq, d, ub, aux):
+    """Input-only terms of the car, once per input: ``beta`` of eq. (14) and
+    ``sin(beta) / l_r`` (the expressions of :func:`_e`)."""
+    l_f, l_r = prm[0], prm[1]
     for lane in range(BLOCK):
-        seq[lane] = s0 + min(lane, lanes - 1)
-        alive[lane] = True
-        for i in range(n):
-            xlo[i, lane] = x0lo[i]
-            xhi[i, lane] = x0hi[i]
-    for lane in range(lanes):
-        s = s0 + lane
-        cert[s] = True
-        for i in range(n):
-            out_lo[s, 0, i] = x0lo[i]
-            out_hi[s, 0, i] = x0hi[i]
-    for j in range(D * S):
-        if j % S == 0:
-            d = j // S
-            for k in range(m):
-                for lane in range(BLOCK):
-                    ub[k, lane] = U[seq[lane], d, k]
-            if code == CAR:
-                l_f, l_r = prm[0], prm[1]
-                for lane in range(BLOCK):
-                    bt = math.atan(l_r / (l_f + l_r) * math.tan(ub[1, lane]))
-                    beta[lane] = bt
-                    cb[lane] = math.sin(bt) / l_r
-        if j == 0:
-            _emb_soa(code, prm, gpi, tab1, tab2, xlo, xhi, ub, beta, cb, res, slo, shi, zlo,
-                     zhi, wlo, whi, ia, ib, ik, inb)
-        for i in range(n):
+        bt = math.atan(l_r / (l_f + l_r) * math.tan(ub[1, lane]))
+        aux[0, lane] = bt
+        aux[1, lane] = math.sin(bt) / l_r
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _pre_none(prm, A, seq, d, ub, aux):
+    """No input-only terms."""
+    return
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _emb_car(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi):
+    """Eq. (16) at both corners for every lane of a block, the operations of :func:`_e`
+    per lane (``aux``: ``beta`` and ``sin(beta) / l_r`` from :func:`_pre_car`)."""
+    for lane in range(BLOCK):
+        a = lo[2, lane] + aux[0, lane]
+        b = hi[2, lane] + aux[0, lane]
+        ca = math.cos(a)
+        cbb = math.cos(b)
+        sa = math.sin(a)
+        sb = math.sin(b)
+        cmin = -1.0 if _has(a, b, math.pi) else min(ca, cbb)
+        cmax = 1.0 if _has(a, b, 0.0) else max(ca, cbb)
+        smin = -1.0 if _has(a, b, -_HALF_PI) else min(sa, sb)
+        smax = 1.0 if _has(a, b, _HALF_PI) else max(sa, sb)
+        v0 = lo[3, lane]
+        v1 = hi[3, lane]
+        p1, p2, p3, p4 = v0 * cmin, v1 * cmin, v0 * cmax, v1 * cmax
+        slo[0, lane] = min(min(p1, p2), min(p3, p4)) - res[0]
+        shi[0, lane] = max(max(p1, p2), max(p3, p4)) + res[0]
+        p1, p2, p3, p4 = v0 * smin, v1 * smin, v0 * smax, v1 * smax
+        slo[1, lane] = min(min(p1, p2), min(p3, p4)) - res[1]
+        shi[1, lane] = max(max(p1, p2), max(p3, p4)) + res[1]
+        c = aux[1, lane]
+        cv0 = c * v0
+        cv1 = c * v1
+        pos = c >= 0.0
+        slo[2, lane] = (cv0 if pos else cv1) - res[2]
+        shi[2, lane] = (cv1 if pos else cv0) + res[2]
+        u0 = ub[0, lane]
+        q1 = (1.0 - whi[0, lane]) * u0
+        q2 = (1.0 - wlo[0, lane]) * u0
+        slo[3, lane] = min(q1, q2) - res[3]
+        shi[3, lane] = max(q1, q2) + res[3]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _emb_quad(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi):
+    """Eq. (24) at both corners for every lane of a block (the operations of :func:`_e`)."""
+    a_g = prm[0]
+    for lane in range(BLOCK):
+        a = lo[4, lane]
+        b = hi[4, lane]
+        ca = math.cos(a)
+        cbb = math.cos(b)
+        sa = math.sin(a)
+        sb = math.sin(b)
+        smin = -1.0 if _has(a, b, -_HALF_PI) else min(sa, sb)
+        smax = 1.0 if _has(a, b, _HALF_PI) else max(sa, sb)
+        cmin = -1.0 if _has(a, b, math.pi) else min(ca, cbb)
+        cmax = 1.0 if _has(a, b, 0.0) else max(ca, cbb)
+        u1 = ub[0, lane]
+        slo[0, lane] = lo[1, lane] - res[0]
+        shi[0, lane] = hi[1, lane] + res[0]
+        slo[1, lane] = (-max(u1 * smax, u1 * smin) + wlo[0, lane]) - res[1]
+        shi[1, lane] = (-min(u1 * smin, u1 * smax) + whi[0, lane]) + res[1]
+        slo[2, lane] = lo[3, lane] - res[2]
+        shi[2, lane] = hi[3, lane] + res[2]
+        slo[3, lane] = (min(u1 * cmin, u1 * cmax) - a_g + wlo[1, lane]) - res[3]
+        shi[3, lane] = (max(u1 * cmax, u1 * cmin) - a_g + whi[1, lane]) + res[3]
+        slo[4, lane] = lo[5, lane] - res[4]
+        shi[4, lane] = hi[5, lane] + res[4]
+        slo[5, lane] = ub[1, lane] - res[5]
+        shi[5, lane] = ub[1, lane] + res[5]
+
+
+def make_block(emb, pre, naux):
+    """The structure-of-arrays certified rollout of one block, for an embedding.
+
+    ``emb(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi)`` writes both corners of eq. (10)
+    for every lane of a block, the slopes ``slo, shi`` (``(n, BLOCK)``, residual
+    included) on the boxes ``[lo, hi]`` under the inputs ``ub`` (``(m, BLOCK)``) and the
+    table's bounds ``[wlo, whi]`` (``(p, BLOCK)``); ``pre(prm, A, seq, d, ub, aux)`` fills
+    the ``naux`` rows of ``aux`` (``(naux, BLOCK)``) with terms that depend on the inputs
+    only, once per control step ``d`` of the lanes' sequences ``seq`` (``A``: data of
+    the caller's choosing). Everything else, the table query, the enclosure iteration,
+    the contractions and the failure handling (a NaN slope never verifies, as in
+    :mod:`safemm.reach`), is this skeleton's, shared by the
+    hand-written kernels (:func:`_emb_car`, :func:`_emb_quad`) and the ones generated
+    from a declared system's graph (:mod:`safemm.codegen`).
+
+    Returns the compiled ``block(s0, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
+    max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert)`` (not cached
+    by itself: the parallel driver that calls it is, with it inside)."""
+
+    @njit(error_model="numpy", inline="always")
+    def slopes(prm, gpi, tab1, tab2, lo, hi, ub, aux, res, slo, shi, zlo, zhi, wlo, whi, ia,
+               ib, ik, inb):
+        origin, top, cell, cells, flo, fhi = tab1
+        tmin1, tmax1 = tab2
+        for i in range(gpi.shape[0]):
+            g = gpi[i]
             for lane in range(BLOCK):
-                live = alive[lane]
-                sl = slo[i, lane] if live else 0.0
-                sh = shi[i, lane] if live else 0.0
-                a = xlo[i, lane] + tau * min(sl, 0.0)
-                b = xhi[i, lane] + tau * max(sh, 0.0)
-                pad = guess_pad * (b - a) + 1e-9 * (1.0 + abs(a) + abs(b))
-                elo[i, lane] = a - pad
-                ehi[i, lane] = b + pad
-        for _ in range(max_iter):
-            _emb_soa(code, prm, gpi, tab1, tab2, elo, ehi, ub, beta, cb, res, slo, shi, zlo,
-                     zhi, wlo, whi, ia, ib, ik, inb)
-            for lane in range(BLOCK):
-                ok[lane] = True
-            for i in range(n):
-                for lane in range(BLOCK):
-                    c_lo = xlo[i, lane] + tau * min(slo[i, lane], 0.0)
-                    c_hi = xhi[i, lane] + tau * max(shi[i, lane], 0.0)
-                    clo[i, lane] = c_lo
-                    chi[i, lane] = c_hi
-                    ok[lane] = ok[lane] & (not ((c_lo < elo[i, lane]) | (c_hi > ehi[i, lane])))
-            left = 0
-            for lane in range(BLOCK):
-                left += alive[lane] & (not ok[lane])
-            if left == 0:
-                break
-            # a verified lane has no component to widen, so only live lanes need a mask
-            for i in range(n):
-                for lane in range(BLOCK):
-                    e_lo = elo[i, lane]
-                    e_hi = ehi[i, lane]
-                    c_lo = clo[i, lane]
-                    c_hi = chi[i, lane]
-                    nlo = min(e_lo, c_lo)
-                    nhi = max(e_hi, c_hi)
-                    pad = 0.2 * (nhi - nlo) + 1e-9 * (1.0 + abs(nlo) + abs(nhi))
-                    live = alive[lane]
-                    elo[i, lane] = nlo - pad if (c_lo < e_lo) & live else e_lo
-                    ehi[i, lane] = nhi + pad if (c_hi > e_hi) & live else e_hi
-        for _ in range(contractions):
-            for i in range(n):
-                for lane in range(BLOCK):
-                    good = ok[lane]
-                    elo[i, lane] = clo[i, lane] if good else xlo[i, lane]
-                    ehi[i, lane] = chi[i, lane] if good else xhi[i, lane]
-            _emb_soa(code, prm, gpi, tab1, tab2, elo, ehi, ub, beta, cb, res, slo, shi, zlo,
-                     zhi, wlo, whi, ia, ib, ik, inb)
-            for i in range(n):
-                for lane in range(BLOCK):
-                    c_lo = xlo[i, lane] + tau * min(slo[i, lane], 0.0)
-                    c_hi = xhi[i, lane] + tau * max(shi[i, lane], 0.0)
-                    clo[i, lane] = c_lo
-                    chi[i, lane] = c_hi
-                    ok[lane] = ok[lane] & (not ((c_lo < elo[i, lane]) | (c_hi > ehi[i, lane])))
-        for lane in range(lanes):
-            if not alive[lane]:
-                continue
-            s = s0 + lane
-            if ok[lane]:
-                for i in range(n):
-                    out_lo[s, j + 1, i] = xlo[i, lane] + tau * slo[i, lane]
-                    out_hi[s, j + 1, i] = xhi[i, lane] + tau * shi[i, lane]
-                    enc_lo[s, j, i] = clo[i, lane]
-                    enc_hi[s, j, i] = chi[i, lane]
-            else:
-                cert[s] = False
-                for jj in range(j, D * S):
-                    for i in range(n):
-                        out_lo[s, jj + 1, i] = -np.inf
-                        out_hi[s, jj + 1, i] = np.inf
-                        enc_lo[s, jj, i] = -np.inf
-                        enc_hi[s, jj, i] = np.inf
-        for i in range(n):
-            for lane in range(BLOCK):
-                step = alive[lane] & ok[lane]
-                xlo[i, lane] = xlo[i, lane] + tau * slo[i, lane] if step else xlo[i, lane]
-                xhi[i, lane] = xhi[i, lane] + tau * shi[i, lane] if step else xhi[i, lane]
+                zlo[i, lane] = lo[g, lane]
+                zhi[i, lane] = hi[g, lane]
+        _bound_soa(gpi.shape[0], origin, top, cell, cells, tmin1, tmax1, flo, fhi, zlo, zhi,
+                   wlo, whi, ia, ib, ik, inb)
+        emb(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi)
+
+    @njit(error_model="numpy")
+    def block(s0, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res, max_iter, guess_pad,
+              contractions, out_lo, out_hi, enc_lo, enc_hi, cert):
+        """Certified rollout of sequences ``s0 .. s0 + BLOCK - 1`` at once: :func:`_one`
+        per lane, with the lane loop innermost and per-lane masks in place of its
+        branches. A lane that has verified keeps its enclosure, so re-evaluating it while
+        other lanes iterate gives the same slopes; a lane that fails is frozen at its last
+        box (with zero slopes) so that it only ever evaluates finite boxes. Lanes past the
+        last sequence repeat it and are not written."""
+        N, D, m = U.shape
+        n = x0lo.shape[0]
+        p = tab1[4].shape[0]
+        lanes = min(BLOCK, N - s0)
+        xlo = np.empty((n, BLOCK))
+        xhi = np.empty((n, BLOCK))
+        slo = np.empty((n, BLOCK))
+        shi = np.empty((n, BLOCK))
+        elo = np.empty((n, BLOCK))
+        ehi = np.empty((n, BLOCK))
+        clo = np.empty((n, BLOCK))
+        chi = np.empty((n, BLOCK))
+        zlo = np.empty((2, BLOCK))
+        zhi = np.empty((2, BLOCK))
+        wlo = np.empty((p, BLOCK))
+        whi = np.empty((p, BLOCK))
+        ia = np.empty((2, BLOCK), np.int64)
+        ib = np.empty((2, BLOCK), np.int64)
+        ik = np.empty((2, BLOCK), np.int64)
+        inb = np.empty(BLOCK, np.bool_)
+        ub = np.empty((m, BLOCK))
+        aux = np.zeros((naux, BLOCK))
+        alive = np.empty(BLOCK, np.bool_)
+        ok = np.empty(BLOCK, np.bool_)
+        seq = np.empty(BLOCK, np.int64)
         for lane in range(BLOCK):
-            alive[lane] = alive[lane] & ok[lane]
+            seq[lane] = s0 + min(lane, lanes - 1)
+            alive[lane] = True
+            for i in range(n):
+                xlo[i, lane] = x0lo[i]
+                xhi[i, lane] = x0hi[i]
+        for lane in range(lanes):
+            s = s0 + lane
+            cert[s] = True
+            for i in range(n):
+                out_lo[s, 0, i] = x0lo[i]
+                out_hi[s, 0, i] = x0hi[i]
+        for j in range(D * S):
+            if j % S == 0:
+                d = j // S
+                for k in range(m):
+                    for lane in range(BLOCK):
+                        ub[k, lane] = U[seq[lane], d, k]
+                pre(prm, A, seq, d, ub, aux)
+            if j == 0:
+                slopes(prm, gpi, tab1, tab2, xlo, xhi, ub, aux, res, slo, shi, zlo, zhi, wlo,
+                       whi, ia, ib, ik, inb)
+            for i in range(n):
+                for lane in range(BLOCK):
+                    live = alive[lane]
+                    sl = slo[i, lane] if live else 0.0
+                    sh = shi[i, lane] if live else 0.0
+                    a = xlo[i, lane] + tau * min(sl, 0.0)
+                    b = xhi[i, lane] + tau * max(sh, 0.0)
+                    pad = guess_pad * (b - a) + 1e-9 * (1.0 + abs(a) + abs(b))
+                    elo[i, lane] = a - pad
+                    ehi[i, lane] = b + pad
+            for _ in range(max_iter):
+                slopes(prm, gpi, tab1, tab2, elo, ehi, ub, aux, res, slo, shi, zlo, zhi, wlo,
+                       whi, ia, ib, ik, inb)
+                for lane in range(BLOCK):
+                    ok[lane] = True
+                for i in range(n):
+                    for lane in range(BLOCK):
+                        c_lo = xlo[i, lane] + tau * min(slo[i, lane], 0.0)
+                        c_hi = xhi[i, lane] + tau * max(shi[i, lane], 0.0)
+                        clo[i, lane] = c_lo
+                        chi[i, lane] = c_hi
+                        ok[lane] = ok[lane] & (c_lo >= elo[i, lane]) & (c_hi <= ehi[i, lane])
+                left = 0
+                for lane in range(BLOCK):
+                    left += alive[lane] & (not ok[lane])
+                if left == 0:
+                    break
+                # a verified lane has no component to widen, so only live lanes need a mask
+                for i in range(n):
+                    for lane in range(BLOCK):
+                        e_lo = elo[i, lane]
+                        e_hi = ehi[i, lane]
+                        c_lo = clo[i, lane]
+                        c_hi = chi[i, lane]
+                        nlo = min(e_lo, c_lo)
+                        nhi = max(e_hi, c_hi)
+                        pad = 0.2 * (nhi - nlo) + 1e-9 * (1.0 + abs(nlo) + abs(nhi))
+                        live = alive[lane]
+                        elo[i, lane] = nlo - pad if (c_lo < e_lo) & live else e_lo
+                        ehi[i, lane] = nhi + pad if (c_hi > e_hi) & live else e_hi
+            for _ in range(contractions):
+                for i in range(n):
+                    for lane in range(BLOCK):
+                        good = ok[lane]
+                        elo[i, lane] = clo[i, lane] if good else xlo[i, lane]
+                        ehi[i, lane] = chi[i, lane] if good else xhi[i, lane]
+                slopes(prm, gpi, tab1, tab2, elo, ehi, ub, aux, res, slo, shi, zlo, zhi, wlo,
+                       whi, ia, ib, ik, inb)
+                for i in range(n):
+                    for lane in range(BLOCK):
+                        c_lo = xlo[i, lane] + tau * min(slo[i, lane], 0.0)
+                        c_hi = xhi[i, lane] + tau * max(shi[i, lane], 0.0)
+                        clo[i, lane] = c_lo
+                        chi[i, lane] = c_hi
+                        ok[lane] = ok[lane] & (c_lo >= elo[i, lane]) & (c_hi <= ehi[i, lane])
+            for lane in range(lanes):
+                if not alive[lane]:
+                    continue
+                s = s0 + lane
+                if ok[lane]:
+                    for i in range(n):
+                        out_lo[s, j + 1, i] = xlo[i, lane] + tau * slo[i, lane]
+                        out_hi[s, j + 1, i] = xhi[i, lane] + tau * shi[i, lane]
+                        enc_lo[s, j, i] = clo[i, lane]
+                        enc_hi[s, j, i] = chi[i, lane]
+                else:
+                    cert[s] = False
+                    for jj in range(j, D * S):
+                        for i in range(n):
+                            out_lo[s, jj + 1, i] = -np.inf
+                            out_hi[s, jj + 1, i] = np.inf
+                            enc_lo[s, jj, i] = -np.inf
+                            enc_hi[s, jj, i] = np.inf
+            for i in range(n):
+                for lane in range(BLOCK):
+                    step = alive[lane] & ok[lane]
+                    xlo[i, lane] = xlo[i, lane] + tau * slo[i, lane] if step else xlo[i, lane]
+                    xhi[i, lane] = xhi[i, lane] + tau * shi[i, lane] if step else xhi[i, lane]
+            for lane in range(BLOCK):
+                alive[lane] = alive[lane] & ok[lane]
+
+    return block
+
+
+_block_car = make_block(_emb_car, _pre_car, 2)
+_block_quad = make_block(_emb_quad, _pre_none, 0)
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
@@ -549,10 +591,17 @@ def _rollout_soa(code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_ite
     if rest >= min_lanes:
         nb += 1
         rest = 0
+    A = np.zeros((1, 1, 1))
     for t in prange(nb + rest):
         if t < nb:
-            _block(t * BLOCK, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
-                   guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert)
+            if code == CAR:
+                _block_car(t * BLOCK, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
+                           max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi,
+                           cert)
+            else:
+                _block_quad(t * BLOCK, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
+                            max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi,
+                            cert)
         else:
             _one(nb * BLOCK + t - nb, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res,
                  max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert)
@@ -561,23 +610,10 @@ def _rollout_soa(code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_ite
 LAYOUTS = {"aos": _rollout, "soa": _rollout_soa}
 
 
-def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max_iter,
-        guess_pad, contractions, layout=None):
-    """Run the compiled certified rollout; returns ``lo, hi, enc_lo, enc_hi, certified``.
-
-    ``layout`` is ``"soa"`` or ``"aos"`` (default :data:`LAYOUT`); both give the same
-    boxes bit for bit (``tests/test_kernels_soa.py``)."""
-    layout = LAYOUT if layout is None else layout
-    if layout not in LAYOUTS:
-        raise ValueError(f"unknown layout {layout!r}; use 'soa' or 'aos'")
-    N, D, _ = U.shape
-    n = x0lo.shape[0]
-    K = D * substeps
-    out_lo = np.empty((N, K + 1, n))
-    out_hi = np.empty((N, K + 1, n))
-    enc_lo = np.empty((N, K, n))
-    enc_hi = np.empty((N, K, n))
-    cert = np.empty(N, dtype=np.bool_)
+def table_args(table):
+    """The cell table of a :class:`safemm.tables.TabulatedBound` as the kernels read it:
+    ``(origin, top, cell, cells, fallback_lo, fallback_hi)`` and ``(tmin, tmax)`` in the
+    2-D layout (a 1-D table gets a dummy second axis)."""
     if table.q == 1:
         # dummy second axis: one cell over [0, 0] that the query always hits
         tab1 = (
@@ -599,6 +635,27 @@ def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max
             table.fallback_hi,
         )
         tab2 = (table.tmin, table.tmax)
+    return tab1, tab2
+
+
+def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max_iter,
+        guess_pad, contractions, layout=None):
+    """Run the compiled certified rollout; returns ``lo, hi, enc_lo, enc_hi, certified``.
+
+    ``layout`` is ``"soa"`` or ``"aos"`` (default :data:`LAYOUT`); both give the same
+    boxes bit for bit (``tests/test_kernels_soa.py``)."""
+    layout = LAYOUT if layout is None else layout
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; use 'soa' or 'aos'")
+    N, D, _ = U.shape
+    n = x0lo.shape[0]
+    K = D * substeps
+    out_lo = np.empty((N, K + 1, n))
+    out_hi = np.empty((N, K + 1, n))
+    enc_lo = np.empty((N, K, n))
+    enc_hi = np.empty((N, K, n))
+    cert = np.empty(N, dtype=np.bool_)
+    tab1, tab2 = table_args(table)
     extra = (int(SOA_MIN_LANES),) if layout == "soa" else ()
     LAYOUTS[layout](
         code,

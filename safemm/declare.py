@@ -57,6 +57,7 @@ corners, so nothing is lost there.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.util
 import math
@@ -949,6 +950,24 @@ class DeclaredSystem:
             else:
                 cnt[ins.out] = np.minimum(sum(cnt[i] for i in ins.args), 2)
         return tuple(single)
+
+    # -- the graph ------------------------------------------------------------------------
+    @property
+    def tape(self) -> tuple[_Instr, ...]:
+        """The checked instruction list of ``f`` (casadi's, in order: inputs, constants,
+        operations, outputs), as the inclusion evaluates it; read by
+        :mod:`safemm.codegen`."""
+        return self._tape
+
+    def graph_hash(self) -> str:
+        """SHA-256 of the graph: the dimensions and every instruction (operation,
+        registers, constants to the bit). Two systems with the same hash have the same
+        inclusion; names, units, ``U`` and ``params`` do not enter it."""
+        parts = [f"safemm-graph-1 n={self.n} m={self.m} p={self.p}"]
+        for ins in self._tape:
+            const = "" if math.isnan(ins.const) else float(ins.const).hex()
+            parts.append(f"{ins.op} {ins.out} {','.join(map(str, ins.args))} {const}")
+        return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
     # -- System protocol ------------------------------------------------------------------
     @property

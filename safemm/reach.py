@@ -335,9 +335,14 @@ def reach_tube(
     max_iter : int
         Tries to find each sub-step's a-priori enclosure (certified only).
     backend : {"auto", "numpy", "compiled"}
-        ``"compiled"`` runs the numba twin of the certified step (built-in systems, i.e.
-        those with a ``kernel()`` method, and a :class:`safemm.tables.TabulatedBound`);
-        ``"auto"`` picks it whenever it applies. Both give the same boxes (tested).
+        ``"compiled"`` runs the numba twin of the certified step with a
+        :class:`safemm.tables.TabulatedBound`: the hand-written kernel of a built-in
+        system (one with a ``kernel()`` method), or for a declared system
+        (:mod:`safemm.declare`) with the natural inclusion the kernel generated from its
+        graph (:mod:`safemm.codegen`, cached on disk); ``"auto"`` picks it whenever it
+        applies. Both give the same boxes as numpy (tested; for a declared graph with
+        library functions other than sin and cos on states, up to the libraries' ulps,
+        sound either way: :mod:`safemm.codegen`).
 
     Returns
     -------
@@ -380,13 +385,25 @@ def reach_tube(
     t = np.arange(n_sub + 1) * tau
     if backend not in ("auto", "numpy", "compiled"):
         raise ValueError(f"unknown backend {backend!r}; use 'auto', 'numpy' or 'compiled'")
-    compiled_ok = (
-        method == "certified" and hasattr(system, "kernel") and isinstance(bound, TabulatedBound)
-    )
-    if backend == "compiled" and not compiled_ok:
+    tabulated = method == "certified" and isinstance(bound, TabulatedBound)
+    compiled_ok = tabulated and hasattr(system, "kernel")
+    generated_ok = False
+    if tabulated and not compiled_ok and hasattr(system, "graph_hash"):
+        from safemm import codegen
+
+        generated_ok = codegen.applies(system)
+    if backend == "compiled" and not (compiled_ok or generated_ok):
         raise ValueError(
-            "the compiled backend needs method='certified', a built-in system and a TabulatedBound"
+            "the compiled backend needs method='certified', a TabulatedBound and a built-in "
+            "system or a declared one with the natural inclusion"
         )
+    if generated_ok and backend != "numpy":
+        res = np.zeros(system.n) if r is None else r
+        lo, hi, enc_lo, enc_hi, cert = codegen.run(
+            system, bound, box0.lo, box0.hi, u, substeps, tau, res, max_iter, GUESS_PAD,
+            CONTRACTIONS,
+        )
+        return Tube(lo, hi, enc_lo, enc_hi, cert, t, substeps, method)
     if compiled_ok and backend != "numpy":
         from safemm import _kernels
 
