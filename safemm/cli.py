@@ -91,12 +91,12 @@ def _add_run_args(p: argparse.ArgumentParser, sim_default: str | None = None) ->
 
     if sim_default is None:
         p.add_argument("scenario_name", nargs="?", metavar="SCENARIO",
-                       help="built-in scenario: car_paper, quad_paper, car, quad")
+                       help="built-in scenario (`safemm list` shows them)")
         p.add_argument("--scenario", dest="scenario_file", metavar="FILE.toml",
                        help="a scenario file (schema: docs/scenario_schema.md)")
     else:
         p.add_argument("--scenario", dest="scenario_arg", metavar="NAME|FILE.toml", default=sim_default,
-                       help=f"built-in scenario (car_paper, quad_paper, car, quad) or a scenario file "
+                       help=f"built-in scenario (`safemm list` shows them) or a scenario file "
                             f"(default {sim_default})")
     p.add_argument("--plant", choices=("mujoco", "ode"), help="override the scenario's plant")
     p.add_argument("--steps", type=int, help="step limit (default: the scenario's max_steps)")
