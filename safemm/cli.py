@@ -401,7 +401,9 @@ class _StepCounts:
 
 def kernel_cache_cold() -> bool:
     """Whether the compiled rollout kernels are missing from numba's cache (the first
-    run then compiles them); True when it cannot be told."""
+    run then compiles them): no kernel of :mod:`safemm._kernels` has a cache index yet
+    (a run compiles only the kernels of its layout, so a warm cache need not hold them
+    all); True when it cannot be told."""
     try:
         from numba.core.registry import CPUDispatcher
 
@@ -413,10 +415,9 @@ def kernel_cache_cold() -> bool:
             return True
         for disp in entry:
             cache = getattr(disp, "_cache", None)
-            index = cache._cache_file._load_index() if cache is not None else {}
-            if not index:
-                return True
-        return False
+            if cache is not None and cache._cache_file._load_index():
+                return False
+        return True
     except Exception:
         return True
 
