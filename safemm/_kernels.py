@@ -402,7 +402,7 @@ def _emb_quad(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi):
         shi[5, lane] = ub[1, lane] + res[5]
 
 
-def make_block(emb, pre, naux):
+def make_block(emb, pre, naux, cache=False):
     """The structure-of-arrays certified rollout of one block, for an embedding.
 
     ``emb(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi)`` writes both corners of eq. (10)
@@ -418,8 +418,11 @@ def make_block(emb, pre, naux):
     from a declared system's graph (:mod:`safemm.codegen`).
 
     Returns the compiled ``block(s0, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
-    max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert)`` (not cached
-    by itself: the parallel driver that calls it is, with it inside)."""
+    max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert)``. The
+    parallel driver that calls it is cached with it inside; ``cache`` also caches the
+    block by itself (the hand-written ones, so that ``safemm.cli.kernel_cache_cold``
+    finds every kernel of this module in numba's cache; a generated block lives in its
+    driver's cache only, beside its generated file)."""
 
     @njit(error_model="numpy", inline="always")
     def slopes(prm, gpi, tab1, tab2, lo, hi, ub, aux, res, slo, shi, zlo, zhi, wlo, whi, ia,
@@ -435,7 +438,7 @@ def make_block(emb, pre, naux):
                    wlo, whi, ia, ib, ik, inb)
         emb(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi)
 
-    @njit(error_model="numpy")
+    @njit(error_model="numpy", cache=cache)
     def block(s0, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res, max_iter, guess_pad,
               contractions, out_lo, out_hi, enc_lo, enc_hi, cert):
         """Certified rollout of sequences ``s0 .. s0 + BLOCK - 1`` at once: :func:`_one`
@@ -575,8 +578,8 @@ def make_block(emb, pre, naux):
     return block
 
 
-_block_car = make_block(_emb_car, _pre_car, 2)
-_block_quad = make_block(_emb_quad, _pre_none, 0)
+_block_car = make_block(_emb_car, _pre_car, 2, cache=True)
+_block_quad = make_block(_emb_quad, _pre_none, 0, cache=True)
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
