@@ -234,9 +234,11 @@ def _certified_substep(system, bound, lo0, hi0, u, tau, residual, max_iter, s_lo
     e_lo, e_hi = c_lo - pad, c_hi + pad
     n_rows = lo0.shape[0]
     ok = np.zeros(n_rows, dtype=bool)
-    f_lo, f_hi = np.empty_like(lo0), np.empty_like(hi0)
-    g_lo, g_hi = np.empty_like(lo0), np.empty_like(hi0)
-    v_lo, v_hi = np.empty_like(lo0), np.empty_like(hi0)
+    # rows that never verify stay frozen at their start box with zero slopes: finite,
+    # ordered boxes for every later evaluation (they are flagged and end as [-inf, inf])
+    f_lo, f_hi = lo0.copy(), hi0.copy()
+    g_lo, g_hi = lo0.copy(), hi0.copy()
+    v_lo, v_hi = np.zeros_like(lo0), np.zeros_like(hi0)
     for _ in range(max_iter):
         s_lo, s_hi = _slopes(system, bound, e_lo, e_hi, u, residual)
         c_lo = lo0 + tau * np.minimum(s_lo, 0.0)
@@ -271,13 +273,6 @@ def _certified_substep(system, bound, lo0, hi0, u, tau, residual, max_iter, s_lo
         f_hi[good] = hi0[good] + tau * s_hi[good]
         g_lo[good], g_hi[good] = c_lo[good], c_hi[good]
         v_lo[good], v_hi[good] = s_lo[good], s_hi[good]
-    bad = ~ok
-    if bad.any():
-        # Keep finite numbers flowing for the failed rows (they are flagged and set to
-        # [-inf, inf] at the end); use the last candidate enclosure.
-        f_lo[bad], f_hi[bad] = e_lo[bad], e_hi[bad]
-        g_lo[bad], g_hi[bad] = e_lo[bad], e_hi[bad]
-        v_lo[bad], v_hi[bad] = s_lo[bad], s_hi[bad]
     return f_lo, f_hi, g_lo, g_hi, v_lo, v_hi, ok
 
 

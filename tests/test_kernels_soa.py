@@ -138,3 +138,26 @@ def test_unknown_layout():
     with pytest.raises(ValueError, match="unknown layout"):
         _kernels.run(code, prm, gpi, table, box0.lo, box0.hi, np.zeros((1, 1, 2)), 1, 0.01,
                      np.zeros(4), 5, GUESS_PAD, CONTRACTIONS, layout="gpu")
+
+
+@pytest.mark.parametrize("name, tau, max_iter", [("quad-1d", 0.2, 3), ("car-2d", 0.05, 2)])
+def test_numpy_path_survives_failing_sequences_and_agrees(name, tau, max_iter):
+    """The numpy specification with a table and sequences that fail certification: no
+    ``invalid box`` from the failed rows (they are frozen at a finite box), the same
+    certified set as the compiled kernel, the same boxes for the certified sequences and
+    the same [-inf, inf] fill for the failed ones."""
+    from safemm.reach import reach_tube
+
+    system, gpi, band, box0 = CASES[name]
+    q = len(gpi)
+    table = TabulatedBound.from_bound(band, Box([-8.0] * q, [8.0] * q), 64)
+    U = _inputs(system, 2 * _kernels.BLOCK, 3, np.random.default_rng(3))
+    h = 4 * tau
+    spec = reach_tube(system, table, box0, U, h, 4, backend="numpy", max_iter=max_iter)
+    fast = reach_tube(system, table, box0, U, h, 4, backend="compiled", max_iter=max_iter)
+    assert 0 < spec.certified.sum() < len(U)  # mixed: the case this test is about
+    np.testing.assert_array_equal(spec.certified, fast.certified)
+    c = spec.certified
+    np.testing.assert_allclose(spec.lo[c], fast.lo[c], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(spec.hi[c], fast.hi[c], rtol=1e-12, atol=1e-12)
+    assert np.all(np.isneginf(spec.lo[~c][:, -1])) and np.all(np.isposinf(spec.hi[~c][:, -1]))
