@@ -426,10 +426,15 @@ def kernel_cache_cold() -> bool:
 
 
 def _install_sigterm():
-    """Make SIGTERM stop the run like Ctrl-C; return the previous handler (or None when
-    not in the main thread)."""
+    """Make SIGTERM stop the run like Ctrl-C, and SIGINT stop it even when the run was
+    started with SIGINT ignored (a background job of a non-interactive shell, where
+    Python keeps the ignore); return the previous handlers ``(sigterm, sigint)`` (or
+    None when not in the main thread)."""
     if threading.current_thread() is not threading.main_thread():
         return None
+    old_int = signal.getsignal(signal.SIGINT)
+    if old_int is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
     fired = []
 
@@ -438,7 +443,7 @@ def _install_sigterm():
             fired.append(signum)
             raise _Terminated()
 
-    return signal.signal(signal.SIGTERM, handler)
+    return signal.signal(signal.SIGTERM, handler), old_int
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -450,7 +455,9 @@ def run_command(args: argparse.Namespace) -> int:
         return _run(args, scn, reserved)
     finally:
         if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+            signal.signal(signal.SIGTERM, previous[0])
+            if previous[1] is not None:  # None: a handler not set from Python
+                signal.signal(signal.SIGINT, previous[1])
 
 
 def _run(args: argparse.Namespace, scn, reserved: list[Path]) -> int:

@@ -427,5 +427,11 @@ def assert_gp_equal(g, h) -> None:
 
 
 if __name__ == "__main__":
+    import signal
+
+    # Ctrl-C stops the fake run like a real one, also when it was started with SIGINT
+    # ignored (a background job): what safemm.cli does for `safemm run`
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     sys.exit(main())

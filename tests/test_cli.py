@@ -77,15 +77,26 @@ def test_user_scenario_file_runs(tmp_path, capsys):
 def test_signal_mid_run_leaves_readable_logs(tmp_path, sig, status):
     from mcap.reader import make_reader
 
+    from safemm.scenario import load_scenario, scenario_to_toml
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from bench_long_run import unreachable
+
+    # the goal walled in: the run cannot end before the signal, however fast the machine
+    scn_path = tmp_path / "walled.toml"
+    scn_path.write_text(scenario_to_toml(unreachable(load_scenario("car_paper"), 5000)))
     rrd, mcap, js = tmp_path / "run.rrd", tmp_path / "run.mcap", tmp_path / "s.json"
     env = dict(os.environ, NUMBA_NUM_THREADS="1")
     proc = subprocess.Popen(
-        SAFEMM + ["run", "quad_paper", "--steps", "100", "--rrd", str(rrd), "--mcap", str(mcap),
-                  "--summary-json", str(js), "--no-progress"],
+        SAFEMM + ["run", "--scenario", str(scn_path), "--steps", "5000", "--rrd", str(rrd),
+                  "--mcap", str(mcap), "--summary-json", str(js), "--no-progress"],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )
     deadline = time.time() + 120
     while time.time() < deadline and (not mcap.exists() or mcap.stat().st_size < 60_000):
+        time.sleep(0.2)
+    start = mcap.stat().st_size  # the scene logged at begin (the car's road: ~110 kB)
+    while time.time() < deadline and mcap.stat().st_size < start + 20_000:  # then steps
         time.sleep(0.2)
     assert proc.poll() is None, "the run ended before the signal"
     proc.send_signal(sig)
