@@ -29,7 +29,7 @@
         rgba="0.8 0.2 0.2 0.8"/>
       <geom name="rotor_right" class="visual" type="cylinder" pos="0 0.45 0.08" size="0.18 0.015"
         rgba="0.2 0.2 0.8 0.8"/>
-      <camera name="track" mode="trackcom" pos="8 0 0.5" xyaxes="0 1 0 0 0 1" fovy="60"/>
+      <camera name="track" mode="trackcom" pos="3.5 0 0.4" xyaxes="0 1 0 0 0 1" fovy="60"/>
     </body>
   </worldbody>
 
