@@ -229,3 +229,26 @@ def test_file_stems_and_connect_urls():
     for bad in ("not a url", "localhost:9876", "http://x", ""):
         with pytest.raises(ValueError, match="--connect"):
             slog.check_connect(bad)
+
+
+@pytest.mark.parametrize("key, value, says", [
+    ("horizon", "100000", "GiB of tubes per search"),
+    ("substeps", "60000", "GiB of tubes per search"),
+    ("h", "1e300", "longer than 3600 s"),
+])
+def test_sizes_a_run_cannot_hold_exit_2_in_one_line(tmp_path, capsys, key, value, says):
+    """Version 1 ran out of memory (huge horizon / substeps) or produced NaN boxes
+    (h = 1e300) mid-run; now the run does not start: exit 2, one line naming the value,
+    no log written."""
+    from safemm.scenario import load_scenario, scenario_to_toml
+
+    text = scenario_to_toml(load_scenario("quad_paper"))
+    lines = [f"{key} = {value}" if line.split("=")[0].strip() == key else line
+             for line in text.splitlines()]
+    path = tmp_path / "big.toml"
+    path.write_text("\n".join(lines) + "\n")
+    mcap = tmp_path / "never.mcap"
+    assert main(["run", "--scenario", str(path), "--no-rrd", "--mcap", str(mcap)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0] and value.replace("1e300", "1e+300") in err[0]
+    assert not mcap.exists()
