@@ -70,7 +70,7 @@ import numpy as np
 from scipy.special import erf as _np_erf
 
 from safemm.box import Box
-from safemm.systems import CarParams, QuadParams, System
+from safemm.systems import CarParams, QuadParams, System, _Dims
 
 __all__ = [
     "DeclaredSystem",
@@ -688,7 +688,7 @@ def _names(value, what) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True, eq=False)
-class DeclaredSystem:
+class DeclaredSystem(_Dims):
     """A system of eq. (2) declared by names, units and a casadi vector field.
 
     Satisfies the :class:`safemm.systems.System` protocol. Built once: ``f`` is traced to
@@ -969,22 +969,7 @@ class DeclaredSystem:
             parts.append(f"{ins.op} {ins.out} {','.join(map(str, ins.args))} {const}")
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
-    # -- System protocol ------------------------------------------------------------------
-    @property
-    def n(self) -> int:
-        """State dimension."""
-        return len(self.state_names)
-
-    @property
-    def m(self) -> int:
-        """Input dimension."""
-        return len(self.input_names)
-
-    @property
-    def p(self) -> int:
-        """Number of unknown functions."""
-        return len(self.disturbance_names)
-
+    # -- System protocol (n, m, p from safemm.systems._Dims) ------------------------------
     def _columns(self, x, u, w):
         x, u, w = np.asarray(x, float), np.asarray(u, float), np.asarray(w, float)
         for a, k, what in ((x, self.n, "x"), (u, self.m, "u"), (w, self.p, "w")):
