@@ -110,6 +110,12 @@ class ReturnCertificate:
         return self.enc_lo[k - 1], self.enc_hi[k - 1]
 
 
+def _box_inward(m, d, r) -> bool:
+    """``M r + d <= 0`` with the relative :data:`PAD` to spare: the whole-box Nagumo
+    condition of :meth:`ReturnCertifier._box_condition`."""
+    return bool(np.all(m @ r + d <= -PAD * (1.0 + np.abs(m) @ r + d)))
+
+
 def _failed(n: int, reason: str) -> ReturnCertificate:
     e = np.zeros((0, n))
     return ReturnCertificate(False, reason, np.zeros(1), e, e, e, e, None)
@@ -281,7 +287,14 @@ class ReturnCertifier:
         Jw_hi))`` with shapes ``(N, n, n)`` and ``(N, n, p)``, and also the value ranges."""
         n = xlo.shape[1]
         var = variables(np.concatenate([xlo, wlo], 1), np.concatenate([xhi, whi], 1))
-        out = self.safety.closed_loop(var[:n], var[n:], DUAL_OPS)
+        return self._loop_jacobians(var[:n], var[n:])
+
+    def _loop_jacobians(self, xs, ws):
+        """The closed loop on the :class:`~safemm.interval.Dual` variables ``xs``, ``ws``:
+        its Jacobians split into the state and ``w`` columns, its ranges kept in
+        ``self._last_range``."""
+        n = len(xs)
+        out = self.safety.closed_loop(xs, ws, DUAL_OPS)
         glo = np.stack([o.glo for o in out], axis=1)
         ghi = np.stack([o.ghi for o in out], axis=1)
         self._last_range = (np.stack([o.lo for o in out], 1), np.stack([o.hi for o in out], 1))
@@ -295,13 +308,7 @@ class ReturnCertifier:
         their correlation across the box in ``z`` instead of being bounded over the
         box's hull in ``x`` (where the roll law's range would reach its soft clip and
         its slope interval would drop to 0)."""
-        n = zlo.shape[1]
-        xs, ws = affine_variables(zlo, zhi, self.x_e, self.V, wlo, whi)
-        out = self.safety.closed_loop(xs, ws, DUAL_OPS)
-        glo = np.stack([o.glo for o in out], axis=1)
-        ghi = np.stack([o.ghi for o in out], axis=1)
-        self._last_range = (np.stack([o.lo for o in out], 1), np.stack([o.hi for o in out], 1))
-        return (glo[:, :, :n], ghi[:, :, :n]), (glo[:, :, n:], ghi[:, :, n:])
+        return self._loop_jacobians(*affine_variables(zlo, zhi, self.x_e, self.V, wlo, whi))
 
     def _x_box(self, zlo, zhi):
         c = 0.5 * (zlo + zhi)
@@ -458,9 +465,7 @@ class ReturnCertifier:
         cond = self._box_condition(bound, r)
         if cond is None:
             return False
-        m, d = cond
-        g = m @ r + d
-        if np.all(g <= -PAD * (1.0 + np.abs(m) @ r + d)):
+        if _box_inward(*cond, r):
             return True
         return self._inward(bound, r)
 
@@ -508,7 +513,7 @@ class ReturnCertifier:
             m, d = cond
             if np.max(np.linalg.eigvals(m).real) >= 0:
                 return None
-            if np.all(m @ r + d <= -PAD * (1.0 + np.abs(m) @ r + d)):
+            if _box_inward(m, d, r):
                 return r
             try:
                 r_new = -np.linalg.solve(m, d + INVARIANT_SLACK * np.max(d) + 1e-12)
@@ -622,14 +627,19 @@ class ReturnCertifier:
             f_elo, f_ehi = zl.copy(), zh.copy()
             f_xlo, f_xhi = self._x_box(zl, zh)
             f_valid = np.ones(len(ia), bool)
+
+            def take(rows, src, a_, b_, elo_, ehi_, xlo_, xhi_, valid_):
+                """Verified slopes for ``rows``, with their enclosure (from ``src``)."""
+                fa[rows], fb[rows] = a_[src], b_[src]
+                f_elo[rows], f_ehi[rows] = elo_[src], ehi_[src]
+                f_xlo[rows], f_xhi[rows] = xlo_[src], xhi_[src]
+                f_valid[rows] = valid_[src]
+
             for _ in range(10):
                 gl, gu, elo, ehi, xlo, xhi, valid = self._slopes(bound, zl, zh, a, b, tau)
                 good = ~ok & np.all(gl >= a, axis=1) & np.all(gu <= b, axis=1)
                 if good.any():
-                    fa[good], fb[good] = a[good], b[good]
-                    f_elo[good], f_ehi[good] = elo[good], ehi[good]
-                    f_xlo[good], f_xhi[good] = xlo[good], xhi[good]
-                    f_valid[good] = valid[good]
+                    take(good, good, a, b, elo, ehi, xlo, xhi, valid)
                     ok |= good
                 if ok.all():
                     break
@@ -641,10 +651,7 @@ class ReturnCertifier:
             gl, gu, elo, ehi, xlo, xhi, valid = self._slopes(bound, zl, zh, fa, fb, tau)
             gl2, gu2, elo2, ehi2, xlo2, xhi2, valid2 = self._slopes(bound, zl, zh, gl, gu, tau)
             tight = ok & np.all(gl2 >= gl, axis=1) & np.all(gu2 <= gu, axis=1)
-            fa[tight], fb[tight] = gl[tight], gu[tight]
-            f_elo[tight], f_ehi[tight] = elo2[tight], ehi2[tight]
-            f_xlo[tight], f_xhi[tight] = xlo2[tight], xhi2[tight]
-            f_valid[tight] = valid2[tight]
+            take(tight, tight, gl, gu, elo2, ehi2, xlo2, xhi2, valid2)
             # Faces that move towards each other (a contracting box) overshoot: the bound
             # over the band a face sweeps falls as the slope grows, so the bounds gl of
             # valid slopes verify slopes beyond the best valid ones and gl2 = bound(gl)
@@ -656,11 +663,7 @@ class ReturnCertifier:
                 good = (np.all(gl3 >= gl2[rest], axis=1) & np.all(gu3 <= gu2[rest], axis=1)
                         & np.all(gl2[rest] >= fa[rest], axis=1)
                         & np.all(gu2[rest] <= fb[rest], axis=1))
-                g = rest[good]
-                fa[g], fb[g] = gl2[g], gu2[g]
-                f_elo[g], f_ehi[g] = elo3[good], ehi3[good]
-                f_xlo[g], f_xhi[g] = xlo3[good], xhi3[good]
-                f_valid[g] = valid3[good]
+                take(rest[good], good, gl2[rest], gu2[rest], elo3, ehi3, xlo3, xhi3, valid3)
             nlo = zl + tau * fa
             nhi = zh + tau * fb
             bad_inv = np.any(nlo > nhi, axis=1)
