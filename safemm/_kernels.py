@@ -641,6 +641,14 @@ def table_args(table):
     return tab1, tab2
 
 
+def outputs(N: int, K: int, n: int):
+    """The arrays a rollout of ``N`` sequences over ``K`` sub-steps of an ``n``-state
+    system fills: ``lo, hi`` ``(N, K + 1, n)``, ``enc_lo, enc_hi`` ``(N, K, n)`` and the
+    certified flags ``(N,)``."""
+    return (np.empty((N, K + 1, n)), np.empty((N, K + 1, n)), np.empty((N, K, n)),
+            np.empty((N, K, n)), np.empty(N, dtype=np.bool_))
+
+
 def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max_iter,
         guess_pad, contractions, layout=None):
     """Run the compiled certified rollout; returns ``lo, hi, enc_lo, enc_hi, certified``.
@@ -650,14 +658,8 @@ def run(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max
     layout = LAYOUT if layout is None else layout
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; use 'soa' or 'aos'")
-    N, D, _ = U.shape
-    n = x0lo.shape[0]
-    K = D * substeps
-    out_lo = np.empty((N, K + 1, n))
-    out_hi = np.empty((N, K + 1, n))
-    enc_lo = np.empty((N, K, n))
-    enc_hi = np.empty((N, K, n))
-    cert = np.empty(N, dtype=np.bool_)
+    out_lo, out_hi, enc_lo, enc_hi, cert = outputs(U.shape[0], U.shape[1] * substeps,
+                                                   x0lo.shape[0])
     tab1, tab2 = table_args(table)
     extra = (int(SOA_MIN_LANES),) if layout == "soa" else ()
     LAYOUTS[layout](

@@ -903,14 +903,8 @@ def run(system: DeclaredSystem, table, x0lo, x0hi, U, substeps, tau, residual, m
     U = np.ascontiguousarray(U, dtype=np.float64)
     A = k.inputs(U)
     tab1, tab2 = _kernels.table_args(table)
-    N, D, _ = U.shape
-    n = x0lo.shape[0]
-    K = D * substeps
-    out_lo = np.empty((N, K + 1, n))
-    out_hi = np.empty((N, K + 1, n))
-    enc_lo = np.empty((N, K, n))
-    enc_hi = np.empty((N, K, n))
-    cert = np.empty(N, dtype=np.bool_)
+    out_lo, out_hi, enc_lo, enc_hi, cert = _kernels.outputs(U.shape[0], U.shape[1] * substeps,
+                                                            x0lo.shape[0])
     k.module.rollout(np.zeros(1), np.asarray(system.gp_inputs, dtype=np.int64), tab1, tab2, A,
                      np.asarray(x0lo, float), np.asarray(x0hi, float), U, int(substeps),
                      float(tau), np.asarray(residual, float), int(max_iter), float(guess_pad),
