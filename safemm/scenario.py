@@ -1005,6 +1005,13 @@ def validate(s: Scenario) -> None:
             f"truth = {s.truth!r} does not serve the {s.system} on the {s.plant!r} plant; "
             f"use one of {ok}"
         )
+    if user and s.plant == "mujoco":
+        from safemm.plants.factory import mujoco_plant_factory
+
+        try:
+            mujoco_plant_factory(system)
+        except ValueError as exc:
+            raise ScenarioError(f"plant = 'mujoco': {exc}") from exc
     if (s.truth == "random_wind") != (s.truth_seed is not None):
         raise ScenarioError(
             "truth = 'random_wind' needs truth_seed"

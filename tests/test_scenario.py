@@ -96,7 +96,7 @@ def _unsafe_on(s: Scenario, dims: tuple[int, int]) -> list:
 
 def test_builtin_names_and_stems():
     names = builtin_scenarios()
-    assert names == ["boat_ode", "car", "car_paper", "quad", "quad_paper"]
+    assert names == ["boat", "boat_ode", "car", "car_paper", "quad", "quad_paper"]
     for name in names:
         assert load_scenario(name).name == name
 

@@ -1,8 +1,9 @@
 """Plants the closed loop drives: the paper's exact equations (:class:`OdePlant`) and the
-MuJoCo models of ``models/`` (:class:`CarPlant`, :class:`QuadrotorPlant`), with the case
-studies' ground truths of the unknown function."""
+MuJoCo models of ``models/`` (:class:`CarPlant`, :class:`QuadrotorPlant`, :class:`BoatPlant`),
+with the case studies' ground truths of the unknown function."""
 
 from safemm.plants.base import Plant, StepOutcome
+from safemm.plants.boat import BoatPlant
 from safemm.plants.car import CarPlant
 from safemm.plants.factory import make_plant
 from safemm.plants.mjcommon import MujocoPlant
@@ -17,6 +18,7 @@ __all__ = [
     "OdePlant",
     "CarPlant",
     "QuadrotorPlant",
+    "BoatPlant",
     "MujocoPlant",
     "reference_ice",
     "ReferenceWind",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -14,9 +15,43 @@ from safemm.plants.quadrotor import QuadrotorPlant
 from safemm.plants.truths import ReferenceWind, reference_ice
 from safemm.systems import make_system
 
-__all__ = ["make_plant"]
+__all__ = ["make_plant", "mujoco_plant_factory"]
 
 KINDS = ("ode", "mujoco")
+
+
+def mujoco_plant_factory(system) -> Callable:
+    """The MuJoCo plant factory of a declared system: the ``mujoco_plant`` attribute of
+    the module that defines its dynamics ``f`` (a user's file can ship its plant next to
+    its system), else of ``safemm.plants.<system name>`` (the boat's,
+    :mod:`safemm.plants.boat`). It is called as ``mujoco_plant(system, h=..., truth=...,
+    scene=..., physics_dt=..., **kw)``.
+
+    Raises
+    ------
+    ValueError
+        When neither module has one, naming both.
+    """
+    name = str(getattr(system, "name", ""))
+    owner = getattr(getattr(system, "dynamics", None), "__module__", None)
+    places = [owner] if owner else []
+    if name.isidentifier():
+        places.append(f"safemm.plants.{name}")
+    for where in places:
+        try:
+            module = importlib.import_module(where)
+        except ModuleNotFoundError as exc:
+            if exc.name != where:
+                raise
+            continue
+        factory = getattr(module, "mujoco_plant", None)
+        if callable(factory):
+            return factory
+    raise ValueError(
+        f"the declared system {name!r} has no MuJoCo plant: define mujoco_plant(system, *, h, "
+        f"truth, scene, physics_dt) in {' or '.join(places) or 'its module'}, or use the "
+        "'ode' plant"
+    )
 
 
 def make_plant(
@@ -36,8 +71,9 @@ def make_plant(
     kind : {"ode", "mujoco"}
         The paper's exact equations (:class:`OdePlant`) or the MuJoCo model.
     system_name : str
-        ``"car"`` or ``"quadrotor"``; for ``"ode"`` with ``system=`` a declared system
-        (:mod:`safemm.declare`), its name (a truth is then required).
+        ``"car"`` or ``"quadrotor"``; with ``system=`` a declared system
+        (:mod:`safemm.declare`), its name: for ``"ode"`` a truth is then required, for
+        ``"mujoco"`` the plant is the system's :func:`mujoco_plant_factory`.
     h : float
         Control step (s).
     truth : callable, optional
@@ -60,11 +96,11 @@ def make_plant(
     """
     if kind not in KINDS:
         raise ValueError(f"unknown plant kind {kind!r}; expected one of {KINDS}")
-    declared = kind == "ode" and hasattr(kw.get("system"), "unknown_from_derivative")
+    declared = hasattr(kw.get("system"), "unknown_from_derivative")
     if system_name not in ("car", "quadrotor") and not declared:
         raise ValueError(
-            f"unknown system {system_name!r}; expected 'car' or 'quadrotor' (or an ODE plant "
-            "with system= a declared system)"
+            f"unknown system {system_name!r}; expected 'car' or 'quadrotor' (or "
+            "system= a declared system)"
         )
     if kind == "ode":
         for name, value in (("scene", scene), ("physics_dt", physics_dt)):
@@ -76,6 +112,9 @@ def make_plant(
         if truth is None:
             truth = reference_ice() if system_name == "car" else ReferenceWind()
         return OdePlant(system, truth, h, **kw)
+    if declared and system_name not in ("car", "quadrotor"):
+        factory = mujoco_plant_factory(kw["system"])
+        return factory(kw.pop("system"), h=h, truth=truth, scene=scene, physics_dt=physics_dt, **kw)
     extra = {} if scene is None else {"scene": scene}
     if system_name == "car":
         if truth is not None:
