@@ -27,7 +27,7 @@ from safemm.plants.paths import models_dir
 from safemm.scenario import ScenarioError, load_scenario, validate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _fake_run import mcap_messages, rrd_verify
+from _fake_run import mcap_messages, rrd_entities, rrd_verify
 
 H = 0.5
 
@@ -200,13 +200,14 @@ def test_declared_system_finds_its_mujoco_plant(tmp_path):
 def fallback_run(tmp_path_factory):
     """The boat scenario with every solve refused: the station keeping (a feedback law the
     plant samples every physics step) from a start drifting north and downstream at speed,
-    with both loggers writing files (rerun strict) and camera frames."""
+    towards the rock at x in [3.5, 5], y in [3.2, 4.7], with both loggers writing files
+    (rerun strict) and camera frames."""
     from safemm.logging import McapLogger, RerunLogger, default_blueprint
     from safemm.loop import run_scenario
     from safemm.planner import Planner
 
     folder = tmp_path_factory.mktemp("boat_fallback")
-    scn = dataclasses.replace(load_scenario("boat"), x0=(1.0, 2.6, 1.5, 1.2))
+    scn = dataclasses.replace(load_scenario("boat"), x0=(2.0, 2.0, 1.0, 0.8))
     rrd, mcap = folder / "boat.rrd", folder / "boat.mcap"
     real_solve = Planner.solve
 
@@ -245,8 +246,11 @@ def test_forced_fallback_is_safe_contained_and_logged(fallback_run):
     assert summary["containment"]["violations"] == 0
     assert any(r.containment_checked for r in records)
     assert summary["band_violations"] == 0
+    uncertified = sum(not r.return_certified for r in records)
+    assert summary["uncertified_fallback_steps"] == uncertified
+    assert summary["return_certified_steps"] == len(records) - uncertified > 0
     for r in records:
-        assert np.all(np.isfinite(r.u)) and r.return_certified
+        assert np.all(np.isfinite(r.u))
         assert r.plant_path.shape == (round(H / example.PHYSICS_DT) + 1, 4)
         for b in scn.unsafe:
             assert not np.any(np.all((r.plant_path >= b.lo) & (r.plant_path <= b.hi), axis=1))
@@ -254,6 +258,12 @@ def test_forced_fallback_is_safe_contained_and_logged(fallback_run):
     assert abs(records[-1].x_next[3]) < abs(scn.x0[3])
     rc, out = rrd_verify(rrd)
     assert rc == 0, out
+    # the 3-D world: the hull's geoms in its body's frame, posed every step; the camera
+    ents = rrd_entities(rrd)
+    assert any(e.startswith("world/bodies/boat/") for e in ents), sorted(ents)
+    assert ents["world/bodies/boat"]["rows"] >= len(records)
+    assert ents["camera"]["rows"] == len(records)
+    assert mcap_messages(mcap, "/scene/mujoco") and mcap_messages(mcap, "/tf/mujoco")
     back = read_run(mcap)
     assert not back.truncated and len(back.steps) == len(records)
     assert len(mcap_messages(mcap, "/run/record")) == len(records)
