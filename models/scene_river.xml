@@ -52,4 +52,9 @@
     <geom name="goal_box" class="marker" pos="4.5 8.75 0.01" size="1.5 0.75 0.01"
       rgba="0.9 0.8 0.1 0.35"/>
   </worldbody>
+
+  <keyframe>
+    <!-- at rest at the station point by the pier (the scenario's x0 and safety target) -->
+    <key name="pier" qpos="0 1.5" qvel="0 0"/>
+  </keyframe>
 </mujoco>

@@ -86,6 +86,9 @@ def test_scene_draws_the_scenarios_banks_and_rocks():
     for rock, name in zip(sorted(rocks, key=lambda b: b.lo[1]), ("rock_0", "rock_1")):
         np.testing.assert_allclose(drawn[name][0], rock.lo[:2], atol=1e-9)
         np.testing.assert_allclose(drawn[name][1], rock.hi[:2], atol=1e-9)
+    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "pier")
+    np.testing.assert_allclose(model.key_qpos[key], scn.x0[:2])
+    np.testing.assert_allclose(model.key_qpos[key], scn.safety.target)
 
 
 def test_one_step_matches_the_declared_ode_within_the_residual(plant):
