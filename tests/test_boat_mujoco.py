@@ -158,6 +158,13 @@ def test_missing_names_and_weak_motors_are_errors(tmp_path):
             BoatPlant(scene=scene)
 
 
+def test_a_drag_other_than_the_declared_one_warns(tmp_path):
+    scene = tmp_path / "boat.xml"
+    scene.write_text((models_dir() / "boat.xml").read_text().replace('data="20"', 'data="30"'))
+    with pytest.warns(UserWarning, match="0.75 1/s differs from the declared system's drag 0.5"):
+        BoatPlant(scene=scene).close()
+
+
 def test_plant_refuses_another_system():
     from safemm.systems import make_system
 

@@ -29,6 +29,7 @@ Command (the model mismatch against the declared ODE, what ``residual`` in
 from __future__ import annotations
 
 import argparse
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,6 +92,12 @@ class BoatPlant(MujocoPlant):
         motors, sensors, body or ``hull_drag``, or motors too weak for the input box.
     TypeError
         A ``current`` that is not callable.
+
+    Warns
+    -----
+    UserWarning
+        When the scene's ``hull_drag / mass`` differs from the declared system's
+        ``params.drag``.
     """
 
     def __init__(
@@ -120,6 +127,14 @@ class BoatPlant(MujocoPlant):
         self.drag = self.hull_drag / self.mass
         """Drag per unit mass ``d`` (1/s)."""
         self._check_motors()
+        declared = getattr(getattr(self.system, "params", None), "drag", None)
+        if declared is not None and abs(float(declared) - self.drag) > 1e-9 * max(1.0, self.drag):
+            warnings.warn(
+                f"scene {scene}: hull_drag / mass = {self.drag:g} 1/s differs from the declared "
+                f"system's drag {float(declared):g} 1/s; the plant departs from the model by that "
+                "much (measure it with python -m safemm.plants.boat and set residual)",
+                UserWarning, stacklevel=2,
+            )
         self._make_data()
         self.state = np.zeros(self.system.n)
         self.reset(np.zeros(self.system.n))
