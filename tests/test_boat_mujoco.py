@@ -86,9 +86,25 @@ def test_scene_draws_the_scenarios_banks_and_rocks():
     for rock, name in zip(sorted(rocks, key=lambda b: b.lo[1]), ("rock_0", "rock_1")):
         np.testing.assert_allclose(drawn[name][0], rock.lo[:2], atol=1e-9)
         np.testing.assert_allclose(drawn[name][1], rock.hi[:2], atol=1e-9)
+    for name, box in (("safe_box", scn.safe), ("goal_box", scn.goal)):
+        g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+        c, half = model.geom_pos[g, :2], model.geom_size[g, :2]
+        np.testing.assert_allclose(c - half, box.lo[:2], atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(c + half, box.hi[:2], atol=1e-9, err_msg=name)
     key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "pier")
     np.testing.assert_allclose(model.key_qpos[key], scn.x0[:2])
     np.testing.assert_allclose(model.key_qpos[key], scn.safety.target)
+
+
+def test_the_boat_scenario_is_boat_ode_on_the_mujoco_plant():
+    """The same task: system, truth, start, sets, rocks, pier and step; the plant's own
+    keys (plant, scene, physics_dt, residual) differ."""
+    a, b = load_scenario("boat"), load_scenario("boat_ode")
+    assert (a.plant, b.plant) == ("mujoco", "ode")
+    for key in ("system", "truth", "x0", "h", "input_box", "safe", "goal", "unsafe"):
+        assert getattr(a, key) == getattr(b, key), key
+    assert a.safety.target == b.safety.target and a.safety.controller == b.safety.controller
+    assert a.physics_dt == example.PHYSICS_DT
 
 
 def test_one_step_matches_the_declared_ode_within_the_residual(plant):
