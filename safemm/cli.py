@@ -507,7 +507,7 @@ def _run(args: argparse.Namespace, scn, reserved: list[Path]) -> int:
     if written:
         print("wrote " + ", ".join(written), file=sys.stderr)
     if args.mcap is not None and Path(args.mcap).is_file():
-        layout = _layout_or_none(scn.system)
+        layout = _layout_or_none(scn.system_obj().name)
         if layout is not None:
             print(f"Foxglove: open {args.mcap} and import the layout {layout}", file=sys.stderr)
     if stopped is not None:

@@ -309,3 +309,39 @@ def test_cli_runs_the_boat_scenario(tmp_path):
     summary = json.loads(proc.stdout[proc.stdout.index("{"):proc.stdout.rindex("}") + 1])
     assert summary["steps"] == 2 and summary["unsafe_entries"] == 0
     assert rrd.stat().st_size > 0 and mcap.stat().st_size > 0
+
+
+def _field(msg: dict, path: str):
+    """Follow a Foxglove message path such as ``c.mean[:]`` in a decoded JSON message."""
+    node = msg
+    for part in path.replace("[:]", "").split("."):
+        node = node[part]
+    return node
+
+
+def test_foxglove_layout_of_the_boat_reads_the_runs_messages(fallback_run):
+    """The shipped layout is the generated one, and every topic and plot path it shows is
+    in the boat run's MCAP."""
+    from safemm.logging.foxglove_layout import foxglove_layout, layout_path
+
+    _, _, _, mcap, _ = fallback_run
+    shipped = json.loads(layout_path("boat").read_text())
+    assert shipped == foxglove_layout("boat")  # regenerate: python -m safemm.logging.foxglove_layout
+    cfg = shipped["configById"]
+    for pid in (i for i in cfg if i.startswith("3D!")):
+        for topic in cfg[pid]["topics"]:
+            assert mcap_messages(mcap, topic), (pid, topic)
+    for pid in (i for i in cfg if i.startswith("Plot!")):
+        c = cfg[pid]
+        paths = [p for s in c["paths"] for p in (s["value"], s.get("xValuePath")) if p]
+        paths += [c["xAxisPath"]["value"]] if c.get("xAxisPath") else []
+        for path in paths:
+            topic, field = path.split(".", 1)
+            msgs = mcap_messages(mcap, topic)
+            assert msgs, (pid, topic)
+            node = _field(msgs[-1][1], field)
+            if path.endswith("[:]"):
+                # the certified bounds are those a plan used: none while every solve is refused
+                assert isinstance(node, list) and (node or ".bounds." in path), path
+            else:
+                assert node is None or isinstance(node, (int, float)), path

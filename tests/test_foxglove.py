@@ -376,8 +376,8 @@ def test_layout_is_installed_and_matches_the_recorded_messages(system):
 
 
 def test_layout_of_an_unknown_system_is_refused():
-    with pytest.raises(ValueError, match="'boat'.*car, quadrotor"):
-        layout_path("boat")
+    with pytest.raises(ValueError, match="'submarine'.*boat, car, quadrotor"):
+        layout_path("submarine")
     assert layout_path("quad") == layout_path("quadrotor")
 
 

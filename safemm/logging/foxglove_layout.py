@@ -56,10 +56,19 @@ SYSTEMS = {
                                          target=(0.0, 0.0, 4.5), target_offset=(0.0, 0.0, 0.0),
                                          target_orientation=(0.0, 0.0, 0.0, 1.0), fovy=45.0, near=0.01, far=5000.0),
     },
+    "boat": {
+        "states": ("x", "y", "vx", "vy"), "units": ("m", "m", "m/s", "m/s"),
+        "inputs": ("ax", "ay"), "input_units": ("m/s^2", "m/s^2"),
+        "gp_inputs": ("y",), "gp_input_units": ("m",), "outputs": ("c",), "output_units": ("m/s",),
+        "camera": fl.ThreeDeeCameraState(perspective=True, distance=26.0, phi=50.0, theta_offset=-90.0,
+                                         target=(3.5, 5.0, 0.0), target_offset=(0.0, 0.0, 0.0),
+                                         target_orientation=(0.0, 0.0, 0.0, 1.0), fovy=45.0, near=0.01, far=5000.0),
+    },
 }
-"""What each built-in system's layout shows: signals with units, GP inputs and outputs,
-and the 3-D camera (car: the road from behind and above; quadrotor: the vertical plane
-of flight from the side)."""
+"""What each system's layout shows: signals with units, GP inputs and outputs, and the 3-D
+camera (car: the road from behind and above; quadrotor: the vertical plane of flight from
+the side; the boat of :mod:`safemm.examples.boat`: the river from the south bank and
+above)."""
 
 ALIASES = {"quad": "quadrotor"}
 """Other names accepted for a system (the scenario names)."""
@@ -148,7 +157,8 @@ def _split(direction: str, first, second, percent: float) -> dict:
 
 
 def foxglove_layout(system: str) -> dict:
-    """The layout of ``system`` (``"car"``, ``"quadrotor"`` or ``"quad"``) as plain data.
+    """The layout of ``system`` (``"car"``, ``"quadrotor"``, ``"quad"`` or ``"boat"``) as
+    plain data.
 
     Raises
     ------
@@ -210,7 +220,7 @@ def foxglove_layout(system: str) -> dict:
 
 def layout_path(system: str) -> Path:
     """Path of the installed layout file of ``system`` (``"car"``, ``"quadrotor"``,
-    ``"quad"``).
+    ``"quad"``, ``"boat"``).
 
     Raises
     ------
