@@ -262,3 +262,35 @@ def test_the_boat_example_declares_and_certifies():
     assert law.hold == "continuous" and ep.plant.policy_dt == law.sample_dt
     assert ep.controller.certificate is not None  # the start is a certified return set
     np.testing.assert_allclose(law.w_nominal, ep.plant.truth(np.array([[1.5]]))[0], atol=0.05)
+
+
+def test_the_boat_law_certifies_a_return_from_downstream_of_the_pier():
+    """The station keeping's first poles are at most the drag (``StationKeeping``
+    docstring): from rest 3 m downstream of the pier, where its inputs saturate, the
+    return still certifies (with ``p1 = 0.8 > d`` its tube grew without bound in ``vx``)."""
+    from safemm.loop import _bound_for, build_episode
+
+    ep = build_episode(load_scenario("boat_ode"))
+    law = ep.controller.safety
+    assert law.poles[0] <= law.drag and law.poles[2] <= law.drag
+    c, r = np.array([3.0, 1.5, 0.0, 0.0]), 0.15
+    cert = ep.certifier.certify(_bound_for(ep), (c - r)[None], (c + r)[None])[0]
+    assert cert.certified, cert.reason
+
+
+def test_the_boat_reaches_the_dock_safely_with_every_return_certified():
+    """``boat_ode`` end to end (planner seed 4, README "Bring your own system"): the dock
+    is reached without an unsafe entry, a containment miss or an observation outside the
+    band, and every step that is not part of the goal plan has a certified return."""
+    import dataclasses
+
+    from safemm.loop import run_scenario
+
+    scn = dataclasses.replace(load_scenario("boat_ode"), seed=4)
+    summary = run_scenario(scn, progress=False)
+    assert summary["reached_goal"], summary
+    assert summary["safe"] and summary["unsafe_entries"] == 0, summary
+    assert summary["uncertified_fallback_steps"] == 0, summary
+    assert summary["containment"]["violations"] == 0, summary
+    assert summary["band_violations"] == 0, summary
+    assert summary["steps"] < scn.max_steps, summary

@@ -140,6 +140,17 @@ class StationKeeping:
     ``c`` around the feed-forward ``c_ff``. Far from the target the position errors
     saturate (``span tanh(e / span)``) and each input saturates smoothly inside ``U``
     (``soft_clip`` to ``share`` of ``a_max``), so the law never leaves ``U``.
+
+    The first pole of each axis is at most the drag, ``p1, p3 <= d``, so that the return
+    from far away certifies too. Where the position term saturates (``tanh`` slope ``s``)
+    the error dynamics become ``e1' = -p1 e1 + e2``,
+    ``e2' = p1 p2 (1 - s) e1 - p2 e2``: still Metzler, neutral at worst
+    (``det = p1 p2 s >= 0``). Where the input saturates (``soft_clip`` slope ``k -> 0``)
+    only the drag is left, ``vx' = const - d vx + d c``, and in the same coordinates
+    ``e2' = (d - p1) p1 e1 + (p1 - d) e2``: the diagonal ``p1 - d`` makes the box
+    embedding expand unless ``p1 <= d``. With the earlier ``p1 = 0.8`` (``> d = 0.5``)
+    every return from 3 m downstream of the pier was lost that way (its tube's width in
+    ``vx`` grew without bound once the input saturated); with ``p1 = 0.4`` it certifies.
     """
 
     target: tuple[float, float]
@@ -150,8 +161,9 @@ class StationKeeping:
     """``d`` of the boat (1/s)."""
     c_ff: float = 0.0
     """Current feed-forward (m/s): the GP mean at ``y_r`` when the run starts."""
-    poles: tuple[float, float, float, float] = (0.8, 1.6, 0.8, 1.6)
-    """``p1, p2`` of the ``x`` and ``p3, p4`` of the ``y`` error dynamics (1/s)."""
+    poles: tuple[float, float, float, float] = (0.4, 1.0, 0.4, 1.0)
+    """``p1, p2`` of the ``x`` and ``p3, p4`` of the ``y`` error dynamics (1/s); ``p1`` and
+    ``p3`` at most the drag (class docstring)."""
     span: float = 2.0
     """Position error beyond which the position terms saturate (m)."""
     share: float = 0.98
