@@ -20,7 +20,8 @@ import rerun as rr
 
 from safemm.examples import boat as example
 from safemm.plants import make_plant
-from safemm.plants.boat import BoatPlant, step_mismatch
+from safemm.plants.boat import BoatPlant
+from safemm.plants.boat_mismatch import step_mismatch
 from safemm.plants.factory import mujoco_plant_factory
 from safemm.plants.mjcommon import load_model, mujoco, warning_count
 from safemm.plants.paths import models_dir
