@@ -27,7 +27,8 @@ from safemm.records import GPSnapshot, RunInfo, StepRecord
 from safemm.safety import make_safety
 from safemm.tables import TabulatedBound
 
-__all__ = ["SAFETY", "Decision", "SafeController", "Episode", "build_episode", "run_scenario"]
+__all__ = ["SAFETY", "Decision", "SafeController", "Episode", "build_episode", "run_scenario",
+           "wrap_state"]
 
 SAFETY = None
 """Marker of a safety action ``pi_safe`` inside a saved plan."""
@@ -262,7 +263,8 @@ def build_episode(scn, *, plant=None) -> Episode:
         safe=scn.terminal if scn.terminal is not None else scn.safe,
         unsafe=tuple(scn.unsafe),
         input_box=scn.input_box,
-        cost=CostSpec(c.explore, c.goal_dims, c.explore_dims, c.alpha, c.altitude_index),
+        cost=CostSpec(c.explore, c.goal_dims, c.explore_dims, c.alpha, c.altitude_index,
+                      c.distance),
         search=SearchConfig(
             candidates=p.candidates,
             iterations=p.iterations,
@@ -545,7 +547,11 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
     if limit < 1:
         raise ValueError(f"the step limit must be positive, got {limit}")
     gp, ctl = ep.gp, ep.controller
-    x = ep.plant.reset(np.array(scn.x0, float))
+    x_plant = ep.plant.reset(np.array(scn.x0, float))
+    # the periodic components (angles) measured wrapped; ``offset`` (whole periods) takes
+    # the plant's own coordinates to the chart the step is planned in
+    x = wrap_state(ep.system, x_plant)
+    offset = x_plant - x
     # what the summary needs of each step, not the records themselves (their plan tubes,
     # paths and camera frames would make memory grow with the run)
     records: list[_Tally] = []
@@ -566,7 +572,7 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
         while not reached and k < limit:
             t_step = time.perf_counter()
             dec = ctl.step(x, bound, sd_fn)
-            rec = _execute(ep, k, x, dec, bound, t_step)
+            rec = _execute(ep, k, x, dec, bound, t_step, offset)
             if frames:
                 try:
                     rec = dataclasses.replace(rec, frame=ep.plant.render())
@@ -579,8 +585,11 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
                         RuntimeWarning,
                         stacklevel=2,
                     )
-            x = rec.x_next
-            reached = bool(ep.info.goal.contains(x))
+            # x_next is in this step's chart (that of its prediction); the next step's
+            # chart wraps it again
+            x = wrap_state(ep.system, rec.x_next)
+            offset = offset + (rec.x_next - x)
+            reached = bool(ep.info.goal.contains(rec.x_next) or ep.info.goal.contains(x))
             # the GP on its plotting grid, only when somebody draws it
             snap = _snapshot(ep, rec.tube_lo, rec.tube_hi, bound) if loggers else None
             t_bound = time.perf_counter()
@@ -629,8 +638,23 @@ def _plan_tube(ep: Episode, x, dec: Decision, bound) -> Tube | None:
     return ep.planner.rollout(x, bound, np.array(seq)[None])
 
 
-def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> StepRecord:
+def wrap_state(system, x) -> np.ndarray:
+    """``x`` (``(..., n)``) with the system's periodic components (``system.periodic``,
+    ``(index, period)`` pairs; none when the system has no such attribute) wrapped into
+    ``[-period / 2, period / 2)``. The dynamics are periodic there, so the wrapped state
+    is the same physical state: the closed loop plans, checks and logs in that chart."""
+    out = np.array(x, float)
+    for i, period in getattr(system, "periodic", ()):
+        out[..., i] = (out[..., i] + 0.5 * period) % period - 0.5 * period
+    return out
+
+
+def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float,
+             offset=None) -> StepRecord:
+    """One step from ``x`` (the chart of :func:`wrap_state`); ``offset`` takes the plant's
+    coordinates to that chart (whole periods of the periodic components)."""
     system, plant, gp, info = ep.system, ep.plant, ep.gp, ep.info
+    offset = np.zeros(system.n) if offset is None else np.asarray(offset, float)
     tube = _plan_tube(ep, x, dec, bound)
     S = info.substeps
     predicted = None
@@ -649,12 +673,19 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> Ste
         if one is not None:
             predicted = one
     out = plant.step(dec.action)
-    x_next = out.x
+    # the plant's state and path in the step's chart (that of x and of the prediction)
+    x_next = np.asarray(out.x, float) - offset
+    path = np.asarray(out.path, float) - offset
     checked = predicted is not None and bool(np.all(np.isfinite(predicted[0])))
     contained = (not checked) or bool(
         np.all(predicted[0] - 1e-9 <= x_next) and np.all(x_next <= predicted[1] + 1e-9)
     )
-    unsafe_hit = bool(np.any(intersects_any(out.path, out.path, info.unsafe)))
+    unsafe_hit = bool(np.any(intersects_any(path, path, info.unsafe)))
+    if out.z_obs is not None and getattr(system, "periodic", ()):
+        # a periodic GP input is learned wrapped, as the planner queries it
+        full = np.zeros(system.n)
+        full[list(system.gp_inputs)] = out.z_obs
+        out = dataclasses.replace(out, z_obs=wrap_state(system, full)[list(system.gp_inputs)])
     z_obs = np.full(len(system.gp_inputs), np.nan) if out.z_obs is None else out.z_obs
     w_obs = np.full(system.p, np.nan) if out.w_obs is None else out.w_obs
     events = list(dec.events)
@@ -701,7 +732,7 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float) -> Ste
         predicted_hi=nan_n if predicted is None else predicted[1],
         x_next=x_next,
         contained=contained,
-        plant_path=out.path,
+        plant_path=path,
         unsafe_hit=unsafe_hit,
         gp_size=int(gp.n_obs_),
         solve_time_s=dec.solve_s,

@@ -42,6 +42,9 @@ class CostSpec:
     """``alpha`` of eq. (22) (1 / unit of the GP's standard deviation)."""
     altitude_index: int = 2
     """State index climbed by the altitude cost."""
+    distance: str = "euclidean"
+    """The distance in eq. (22): ``"euclidean"`` or ``"geodesic"`` (around the unsafe
+    boxes, :class:`safemm.distance.GeodesicDistance`)."""
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,14 @@ class SearchConfig:
     give_up_violation: float = 0.5
     """"Far from feasible": best violation above this (relative units of
     :meth:`Planner.violation`). The problem is posed again at the next step."""
+    give_up_first_violation: float = 1.0
+    """A goal search whose first iteration's best violation is above this stops after it
+    (a budget rule, like ``give_up_after``: it only decides when the planner stops trying,
+    never what is certified; explore searches, whose failure means a fallback, keep
+    ``give_up_after``). Measured on ``quad_paper`` (seeds 0-2, 117 goal attempts):
+    no attempt above 0.8 after its first iteration became feasible in that solve, and the
+    failed goal attempts were 60 % of the planning time (``benchmarks/bench_closed_loop.py``).
+    ``inf`` disables it."""
     polish_violation: float = 0.3
     """A search that ends infeasible but closer than this gets a second, larger round
     (``polish_candidates`` per iteration, ``polish_iterations`` more iterations)."""
@@ -174,6 +185,10 @@ class Planner:
             )
         if self.cost.explore not in ("info", "altitude"):
             raise ValueError(f"unknown explore cost {self.cost.explore!r}; use 'info' or 'altitude'")
+        if self.cost.distance not in ("euclidean", "geodesic"):
+            raise ValueError(
+                f"unknown distance {self.cost.distance!r}; use 'euclidean' or 'geodesic'"
+            )
         if self.residual is not None:
             self.residual = as_vector(self.residual, "residual", n)
         self._rng = np.random.default_rng(self.seed)
@@ -185,6 +200,9 @@ class Planner:
         self._goal_dims = _dims(self.cost.goal_dims, n)
         self._explore_dims = _dims(self.cost.explore_dims or self.cost.goal_dims, n)
         self._cgoal = self.goal.center
+        self._geodesic = (
+            self._geodesic_field() if self.cost.distance == "geodesic" else None
+        )
         self._lib_lo = np.zeros((0, n))
         self._lib_hi = np.zeros((0, n))
         self._lib_cert: list = []
@@ -307,9 +325,33 @@ class Planner:
             raise ValueError("the 'info' explore cost (eq. (22)) needs the GP's sd_fn")
         z = c[..., list(self.system.gp_inputs)]
         s = np.max(np.atleast_1d(sd_fn(z)).reshape(z.shape[:-1] + (-1,)), axis=-1)
-        dist = np.linalg.norm(c[..., self._explore_dims] - self._cgoal[self._explore_dims], axis=-1)
+        if self._geodesic is not None:
+            dist = self._geodesic(c[..., self._explore_dims])
+        else:
+            dist = np.linalg.norm(c[..., self._explore_dims] - self._cgoal[self._explore_dims],
+                                  axis=-1)
         a = self.cost.alpha
         return -np.sum(a * s - dist * np.exp(-a * s), axis=-1)  # eq. (22)
+
+    def _geodesic_field(self):
+        """The geodesic distance of eq. (22) on the plane of the explore dims, over the
+        finite extent of the safe, goal and unsafe boxes there."""
+        from safemm.distance import GeodesicDistance
+
+        dims = list(self._explore_dims)
+        boxes = [self.safe, self.goal, *self.unsafe]
+        lo = np.stack([b.lo[dims] for b in boxes])
+        hi = np.stack([b.hi[dims] for b in boxes])
+        lo = np.where(np.isfinite(lo), lo, np.nan)
+        hi = np.where(np.isfinite(hi), hi, np.nan)
+        both = np.concatenate([lo, hi])
+        if np.any(np.all(np.isnan(both), axis=0)):
+            raise ValueError(
+                f"a geodesic distance on dims {dims} needs finite bounds there: the safe, goal "
+                "and unsafe boxes are all unbounded along one of them"
+            )
+        ext = Box(np.nanmin(both, axis=0), np.nanmax(both, axis=0))
+        return GeodesicDistance(self.goal, self.unsafe, dims, ext)
 
     def evaluate(self, x, bound, batch, mode: str, sd_fn=None):
         """Roll out ``batch`` (``(N, D, m)``) and score it against ``mode``'s target.
@@ -429,6 +471,9 @@ class Planner:
                 if found_at is not None and r_it - found_at >= cfg.stop_after_feasible:
                     break
                 if found_at is None and r_it >= give_up and best[0] > cfg.give_up_violation:
+                    break
+                if (mode == "goal" and found_at is None and it == 1
+                        and best[0] > cfg.give_up_first_violation):
                     break
                 elite = batch[order[: cfg.elite]]
                 new_mean = elite.mean(axis=0)

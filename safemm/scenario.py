@@ -65,6 +65,7 @@ __all__ = [
     "GP_BOUNDS",
     "INTEGRATORS",
     "EXPLORE_COSTS",
+    "DISTANCES",
     "is_user_spec",
     "load_user_object",
     "system_planes",
@@ -80,6 +81,9 @@ INTEGRATORS = ("certified", "rk4")
 """Integrators of the embedding system."""
 EXPLORE_COSTS = ("info", "altitude")
 """Explore costs: eq. (22) (car) or ``-sum_d C_d,z`` (quadrotor)."""
+DISTANCES = ("euclidean", "geodesic")
+"""The distance to the goal in eq. (22): straight, or around the unsafe boxes
+(:class:`safemm.distance.GeodesicDistance`)."""
 
 # Which (system, plant) pairs each truth serves. The MuJoCo car's ice is its scene's
 # friction patches; the quadrotor's wind is a force the plant applies, on either plant.
@@ -485,9 +489,21 @@ class CostConfig:
     """``alpha`` of eq. (22) (inverse unit of the GP standard deviation)."""
     altitude_index: int = 2
     """State index climbed by the ``"altitude"`` explore cost (quadrotor: 2, z)."""
+    distance: str = "euclidean"
+    """The distance ``|C_d - C_goal|`` of eq. (22): ``"euclidean"`` (the paper's) or
+    ``"geodesic"``, the length of the shortest path to the goal around the unsafe boxes
+    on the plane of ``explore_dims`` (one or two indices;
+    :class:`safemm.distance.GeodesicDistance`), which has no local minimum in front of a
+    wall. Only for ``explore = "info"``."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "explore", _str(self.explore, "cost.explore", EXPLORE_COSTS))
+        object.__setattr__(self, "distance", _str(self.distance, "cost.distance", DISTANCES))
+        if self.distance != "euclidean" and self.explore != "info":
+            raise ScenarioError(
+                f"cost.distance = {self.distance!r} is only used by explore = 'info', not "
+                f"{self.explore!r}; remove it"
+            )
         for name in ("goal_dims", "explore_dims"):
             value = getattr(self, name)
             if value is not None:
@@ -967,6 +983,13 @@ def validate(s: Scenario) -> None:
     # cost and planner
     _check_indices(s.cost.goal_dims, n, "cost.goal_dims")
     _check_indices(s.cost.explore_dims, n, "cost.explore_dims")
+    if s.cost.distance == "geodesic":
+        dims = s.cost.explore_dims or s.cost.goal_dims or tuple(range(n))
+        if len(dims) not in (1, 2):
+            raise ScenarioError(
+                f"cost.distance = 'geodesic' needs one or two explore dims, got {list(dims)}; "
+                "set cost.explore_dims (the car: [0, 1])"
+            )
     if s.cost.explore == "altitude" and s.cost.altitude_index >= n:
         raise ScenarioError(
             f"cost.altitude_index = {s.cost.altitude_index} is outside the state (n = {n})"
@@ -1097,7 +1120,7 @@ _TOP_OPTIONAL = (
 _GP_REQUIRED = ("sigma_f", "length_scale", "sigma_n", "domain_lo", "domain_hi")
 _GP_OPTIONAL = ("beta", "bound", "cells")
 _COST_REQUIRED = ("explore",)
-_COST_OPTIONAL = ("goal_dims", "explore_dims", "alpha", "altitude_index")
+_COST_OPTIONAL = ("goal_dims", "explore_dims", "alpha", "altitude_index", "distance")
 _SAFETY_OPTIONAL = ("certify", "target", "margin", "tau", "t_max", "top", "library",
                     "controller")
 _PLANNER_OPTIONAL = (

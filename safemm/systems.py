@@ -55,6 +55,12 @@ class System(Protocol):
         depends on ``x_i`` or ``x_hat_i``, directly or through ``w`` (the built-ins), and
         for the full-box inclusions of :mod:`safemm.declare` (whose ``f_i`` may depend on
         ``x_i``). The certified integrator of :mod:`safemm.reach` requires it.
+    periodic : tuple of (int, float), optional
+        ``(index, period)`` of the state components on which ``f`` is periodic (angles).
+        The closed loop measures those components wrapped into ``[-period/2, period/2)``
+        (:func:`safemm.loop.wrap_state`), so that a vehicle that turned over once more is
+        where it was: inside the same safe and goal boxes. A system without the
+        attribute has none.
     """
 
     name: str
@@ -163,6 +169,8 @@ class KinematicBicycle(_Dims):
     disturbance_names: tuple[str, ...] = ("g",)
     gp_inputs: tuple[int, ...] = (0, 1)
     diagonal_free: bool = True
+    periodic: tuple[tuple[int, float], ...] = ((2, 2 * np.pi),)
+    """The heading ``psi`` (eq. (13) depends on it through ``cos`` and ``sin`` only)."""
 
     @property
     def input_box(self) -> Box:
@@ -270,6 +278,8 @@ class PlanarQuadrotor(_Dims):
     disturbance_names: tuple[str, ...] = ("g1", "g2")
     gp_inputs: tuple[int, ...] = (2,)
     diagonal_free: bool = True
+    periodic: tuple[tuple[int, float], ...] = ((4, 2 * np.pi),)
+    """The roll ``theta`` (eq. (23) depends on it through ``cos`` and ``sin`` only)."""
 
     @property
     def input_box(self) -> Box:

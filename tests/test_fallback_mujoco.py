@@ -335,13 +335,14 @@ def test_the_brake_stops_the_car_short_of_the_obstacle_and_the_wall(runs):
 
 
 def test_theta_near_two_pi_behaves_like_its_wrapped_value(runs):
-    """The law wraps theta: from theta = 2 pi - 0.07 the quadrotor flies the same path as
-    from -0.07, its theta 2 pi above."""
+    """The loop measures theta wrapped (``safemm.loop.wrap_state``), and the law wraps it
+    too: from theta = 2 pi - 0.07 the quadrotor flies the run it flies from -0.07, which
+    the records show in the same chart."""
     a, b = runs("quad_wrapped"), runs("quad_unwrapped")
     assert len(a.records) == len(b.records) == CASES["quad_wrapped"].steps
+    assert a.records[0].x[4] == pytest.approx(b.records[0].x[4]) == pytest.approx(-0.07)
     for ra, rb in zip(a.records, b.records):
         np.testing.assert_allclose(ra.u, rb.u, atol=1e-6)
-        pa, pb = ra.plant_path, rb.plant_path
-        np.testing.assert_allclose(pa[:, [0, 1, 2, 3, 5]], pb[:, [0, 1, 2, 3, 5]], atol=1e-6)
-        np.testing.assert_allclose(pa[:, 4] - pb[:, 4], TWO_PI, atol=1e-6)
+        np.testing.assert_allclose(ra.plant_path, rb.plant_path, atol=1e-6)
+        assert np.all(np.abs(ra.x[4]) <= np.pi)
     assert a.summary["unsafe_entries"] == b.summary["unsafe_entries"]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import rerun as rr
 
+from safemm.box import Box
 from safemm.logging import McapLogger, MultiLogger, RerunLogger, default_blueprint, replay
 from safemm.logging.events import (
     ERROR,
@@ -318,6 +319,12 @@ def test_a_real_forced_fallback_run_is_logged_to_the_end(tmp_path, monkeypatch, 
     from safemm.scenario import load_scenario
 
     scn = load_scenario(name)
+    if name == "car_paper":
+        # a goal the shifted plan cannot stumble into (facing back): the run must last
+        # until only the brake is left
+        lo, hi = scn.goal.lo.copy(), scn.goal.hi.copy()
+        lo[2], hi[2] = 2.0, 3.0
+        scn = dataclasses.replace(scn, goal=Box(lo, hi))
     real_solve = Planner.solve
     refuse = {"on": False}
 

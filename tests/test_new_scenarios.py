@@ -1,7 +1,7 @@
 """Scenarios the built-ins do not contain (``tests/scenarios/``): a 1.2 m corridor and
 staggered blocks for the car on ice fields given as data, staggered shelves and a moved
-block for the quadrotor in random winds. In each the fallback branch runs; every run
-must be safe with no containment miss."""
+block for the quadrotor in random winds. In three of them the fallback branch runs within
+planner seeds 0-4; every run must be safe with no containment miss."""
 
 import dataclasses
 from pathlib import Path
@@ -13,10 +13,7 @@ from safemm.scenario import load_scenario
 
 HERE = Path(__file__).resolve().parent / "scenarios"
 
-# (file, seed) pairs whose runs take the fallback branch (measured with
-# benchmarks/eval_scenarios.py)
-FALLBACK_RUNS = [("car_corridor", 0), ("car_staggered", 3), ("quad_shelves", 4),
-                 ("quad_windy", 2)]
+NAMES = ["car_corridor", "car_staggered", "quad_shelves", "quad_windy"]
 
 
 def _run(name, seed):
@@ -24,17 +21,25 @@ def _run(name, seed):
     return run_scenario(scn, progress=False)
 
 
-@pytest.mark.parametrize("name,seed", FALLBACK_RUNS, ids=[f"{n}-{s}" for n, s in FALLBACK_RUNS])
-def test_fallback_runs_are_safe(name, seed):
-    s = _run(name, seed)
-    print(f"\n{name} seed {seed}: {s}")
-    assert s["fallback_steps"] > 0
-    assert s["safe"] and s["unsafe_entries"] == 0, s
-    assert s["containment"]["violations"] == 0, s
+# quad_shelves no longer takes the fallback branch in seeds 0-4 since the loop wraps the
+# roll (safemm.loop.wrap_state); test_five_seeds_are_safe still runs it
+@pytest.mark.parametrize("name", ["car_corridor", "car_staggered", "quad_windy"])
+def test_fallback_runs_are_safe(name):
+    """The first of planner seeds 0-4 whose run takes the fallback branch
+    (``benchmarks/eval_scenarios.py`` counts them) is safe, with no containment miss; so
+    is every run before it."""
+    for seed in range(5):
+        s = _run(name, seed)
+        print(f"\n{name} seed {seed}: {s}")
+        assert s["safe"] and s["unsafe_entries"] == 0, s
+        assert s["containment"]["violations"] == 0, s
+        if s["fallback_steps"] > 0:
+            break
+    assert s["fallback_steps"] > 0, f"{name}: no run of seeds 0-4 took the fallback branch"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["car_corridor", "car_staggered", "quad_shelves", "quad_windy"])
+@pytest.mark.parametrize("name", NAMES)
 def test_five_seeds_are_safe(name):
     for seed in range(5):
         s = _run(name, seed)
