@@ -3,6 +3,11 @@ violations, certified-return steps and planning times, as one table.
 
     python benchmarks/eval_scenarios.py                       # built-ins and tests/scenarios
     python benchmarks/eval_scenarios.py car_paper --seeds 0 1 2 3 4 --json out.json
+    python benchmarks/eval_scenarios.py tests/scenarios/car_staggered.toml --x0 1=2.5 \
+        --distance euclidean                                  # another start, the paper's cost
+
+Each scenario ends with one line over its seeds: reached, steps to the goal (median over
+the runs that reached it), fallback steps and unsafe entries in all, planning median.
 """
 
 from __future__ import annotations
@@ -20,13 +25,22 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def evaluate(name: str, seeds) -> list[dict]:
+def evaluate(name: str, seeds, x0=(), distance=None) -> list[dict]:
+    import numpy as np
+
     from safemm.loop import run_scenario
     from safemm.scenario import load_scenario
 
     rows = []
     for seed in seeds:
         scn = dataclasses.replace(load_scenario(name), seed=seed)
+        if x0:
+            start = np.array(scn.x0, float)
+            for i, v in x0:
+                start[i] = v
+            scn = dataclasses.replace(scn, x0=tuple(start))
+        if distance is not None:
+            scn = dataclasses.replace(scn, cost=dataclasses.replace(scn.cost, distance=distance))
         s = run_scenario(scn, progress=False)
         rows.append({
             "scenario": scn.name, "seed": seed, "reached": s["reached_goal"],
@@ -45,7 +59,21 @@ def evaluate(name: str, seeds) -> list[dict]:
               f"containment {r['containment_checked']}/{r['containment_violations']}  "
               f"band {r['band_violations']}  certified {r['return_certified_steps']}  "
               f"plan {r['plan_median_ms']:.0f}/{r['plan_p95_ms']:.0f} ms", flush=True)
+    done = [r["steps"] for r in rows if r["reached"]]
+    print(f"{rows[0]['scenario']:<14} seeds {len(rows)}: reached {len(done)}/{len(rows)}, "
+          f"steps to goal median {np.median(done) if done else '-'}, fallback "
+          f"{sum(r['fallback'] for r in rows)}, unsafe {sum(r['unsafe'] for r in rows)}, "
+          f"planning median {np.median([r['plan_median_ms'] for r in rows]):.1f} ms",
+          flush=True)
     return rows
+
+
+def _assignment(text: str) -> tuple[int, float]:
+    try:
+        i, v = text.split("=")
+        return int(i), float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected INDEX=VALUE, got {text!r}") from None
 
 
 def main() -> None:
@@ -53,10 +81,14 @@ def main() -> None:
     ap.add_argument("names", nargs="*", help="scenario names or TOML files (default: all)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--json", metavar="PATH", help="write the rows as JSON")
+    ap.add_argument("--x0", type=_assignment, action="append", default=[], metavar="I=V",
+                    help="start with state component I at V (repeatable)")
+    ap.add_argument("--distance", choices=["euclidean", "geodesic"],
+                    help="override cost.distance (explore = 'info' scenarios)")
     args = ap.parse_args()
     names = args.names or (["car_paper", "quad_paper", "car", "quad"]
                            + sorted(glob.glob(str(ROOT / "tests" / "scenarios" / "*.toml"))))
-    rows = [r for n in names for r in evaluate(n, args.seeds)]
+    rows = [r for n in names for r in evaluate(n, args.seeds, args.x0, args.distance)]
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     bad = [r for r in rows if not r["safe"] or r["containment_violations"]]

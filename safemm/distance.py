@@ -39,9 +39,9 @@ class GeodesicDistance:
     cell centres; points outside the grid add their distance to it.
 
     The path lengths overestimate the true (continuous) shortest path by at most the
-    8-neighbour grid's metric error (about 8 %) plus the blocked margin around each
-    obstacle, and equal the straight-line distance to the goal within one cell where no
-    obstacle is in the way.
+    8-neighbour grid's metric error (8.2 %) plus the blocked margin around each obstacle
+    and a cell; where no obstacle is in the way that path is the straight line to the
+    goal (``tests/test_distance.py`` checks both).
 
     Parameters
     ----------
@@ -160,11 +160,16 @@ class GeodesicDistance:
 
     def __call__(self, points) -> np.ndarray:
         """Distance to the goal of ``points`` (``(..., len(dims))``, the plane's
-        coordinates), shape ``(...)``."""
+        coordinates), shape ``(...)``; ``inf`` where a point is not finite."""
         p = np.asarray(points, float)
         q = len(self.dims)
         if p.shape[-1:] != (q,):
             raise ValueError(f"points must have {q} components, got shape {p.shape}")
+        bad = ~np.all(np.isfinite(p), axis=-1)
+        if np.any(bad):
+            out = np.full(p.shape[:-1], np.inf)
+            out[~bad] = self(p[~bad])
+            return out
         g = (p - self.origin) / self.cell
         top = np.array(self.shape[:q], float) - 1.0
         gc = np.clip(g, 0.0, top)

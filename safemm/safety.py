@@ -295,18 +295,23 @@ class QuadReturn:
         return np.stack([u1.lo, u2.lo], 1), np.stack([u1.hi, u2.hi], 1)
 
     def __call__(self, x) -> np.ndarray:
-        x = np.asarray(x, float)
-        xw = list(x)
-        xw[4] = float(wrap_angle(x[4]))
-        if abs(xw[4]) >= 0.5 * np.pi:
-            # upside down: the thrust law does not apply; level the vehicle first
-            u2 = -8.0 * (2.0 * xw[4] + xw[5])
-            u1 = max(self.input_box.lo[0], 0.0)
-            return np.array([u1, float(np.clip(u2, self.input_box.lo[1], self.input_box.hi[1]))])
-        u1, u2 = self.law(xw, NUMPY_OPS)
+        return self.act(np.asarray(x, float)[None])[0]
+
+    def act(self, x) -> np.ndarray:
+        """The inputs the plant applies at the states ``x`` (``(N, 6)``): ``(N, 2)``.
+
+        ``theta`` is wrapped; upside down (``|theta| >= pi/2``, where the thrust law does
+        not apply) the vehicle is levelled first with no thrust below 0; elsewhere the law,
+        whose inputs leave ``U`` only in states the certificate rejects, clipped to ``U``."""
+        x = np.array(x, float)
+        x[:, 4] = wrap_angle(x[:, 4])
         lo, hi = self.input_box.lo, self.input_box.hi
-        # the inputs leave U only in states the certificate rejects; clip for the plant
-        return np.array([float(np.clip(u1, lo[0], hi[0])), float(np.clip(u2, lo[1], hi[1]))])
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            u1, u2 = self.law(list(x.T), NUMPY_OPS)
+        upside = np.abs(x[:, 4]) >= 0.5 * np.pi
+        u1 = np.where(upside, max(lo[0], 0.0), np.clip(np.nan_to_num(u1), lo[0], hi[0]))
+        u2 = np.where(upside, -8.0 * (2.0 * x[:, 4] + x[:, 5]), np.nan_to_num(u2))
+        return np.stack([u1, np.clip(u2, lo[1], hi[1])], axis=1)
 
 
 def make_safety(system: System, h: float, input_box: Box, safe: Box, *, wind_ff=(0.0, 0.0),

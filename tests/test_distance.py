@@ -39,6 +39,7 @@ def test_free_plane_is_the_straight_distance():
     assert np.all(got >= exact - 2 * field.cell)
     assert np.all(got <= 1.083 * exact + 2 * field.cell)
     assert np.all(field(np.array([[5.5, 0.0], [5.1, 0.9]])) == 0.0)
+    np.testing.assert_array_equal(field(np.array([[np.nan, 0.0], [5.5, 0.0]])), [np.inf, 0.0])
 
 
 def test_a_wall_is_walked_around():
