@@ -78,7 +78,7 @@ class SearchConfig:
     never what is certified; explore searches, whose failure means a fallback, keep
     ``give_up_after``). Measured on ``quad_paper`` (seeds 0-2, 117 goal attempts):
     no attempt above 0.8 after its first iteration became feasible in that solve, and the
-    failed goal attempts were 60 % of the planning time (``benchmarks/bench_closed_loop.py``).
+    failed goal attempts took 60 % of the planning time (the solves timed per mode).
     ``inf`` disables it."""
     polish_violation: float = 0.3
     """A search that ends infeasible but closer than this gets a second, larger round
