@@ -28,7 +28,7 @@ from safemm.safety import make_safety
 from safemm.tables import TabulatedBound
 
 __all__ = ["SAFETY", "Decision", "SafeController", "Episode", "build_episode", "run_scenario",
-           "wrap_state"]
+           "wrap_state", "align_periodic"]
 
 SAFETY = None
 """Marker of a safety action ``pi_safe`` inside a saved plan."""
@@ -649,6 +649,16 @@ def wrap_state(system, x) -> np.ndarray:
     return out
 
 
+def align_periodic(system, x, centre) -> np.ndarray:
+    """``x`` (``(n,)``) with each periodic component moved by the whole number of periods
+    that brings it nearest ``centre`` (``(n,)``): the same physical state, in the chart of
+    a box centred there."""
+    out = np.array(x, float)
+    for i, period in getattr(system, "periodic", ()):
+        out[i] += period * np.round((centre[i] - out[i]) / period)
+    return out
+
+
 def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float,
              offset=None) -> StepRecord:
     """One step from ``x`` (the chart of :func:`wrap_state`); ``offset`` takes the plant's
@@ -677,9 +687,14 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float,
     x_next = np.asarray(out.x, float) - offset
     path = np.asarray(out.path, float) - offset
     checked = predicted is not None and bool(np.all(np.isfinite(predicted[0])))
-    contained = (not checked) or bool(
-        np.all(predicted[0] - 1e-9 <= x_next) and np.all(x_next <= predicted[1] + 1e-9)
-    )
+    if checked:
+        # a certificate's box may be in the chart of an earlier step: compare the periodic
+        # components by the turn nearest the box (the same physical state)
+        near = align_periodic(system, x_next, 0.5 * (predicted[0] + predicted[1]))
+        contained = bool(np.all(predicted[0] - 1e-9 <= near)
+                         and np.all(near <= predicted[1] + 1e-9))
+    else:
+        contained = True
     unsafe_hit = bool(np.any(intersects_any(path, path, info.unsafe)))
     if out.z_obs is not None and getattr(system, "periodic", ()):
         # a periodic GP input is learned wrapped, as the planner queries it

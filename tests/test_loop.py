@@ -247,3 +247,16 @@ def test_wrap_state_wraps_only_the_periodic_components():
         pass
 
     np.testing.assert_array_equal(wrap_state(Plain(), x), x)
+
+
+def test_containment_compares_angles_by_the_nearest_turn():
+    """A certificate's box from an earlier step's chart (theta near pi) and a state
+    measured in the next chart (theta wrapped past -pi) are the same physical state."""
+    from safemm.loop import align_periodic
+    from safemm.systems import make_system
+
+    quad = make_system("quadrotor")
+    box_centre = np.array([0.0, 0.0, 0.0, 0.0, 3.1, 0.0])
+    x = np.array([0.5, 0.0, 0.0, 0.0, 3.2 - 2 * np.pi, 0.0])
+    np.testing.assert_allclose(align_periodic(quad, x, box_centre), [0.5, 0, 0, 0, 3.2, 0])
+    np.testing.assert_allclose(align_periodic(quad, x, np.zeros(6)), x)
