@@ -59,8 +59,10 @@ class System(Protocol):
         ``(index, period)`` of the state components on which ``f`` is periodic (angles).
         The closed loop measures those components wrapped into ``[-period/2, period/2)``
         (:func:`safemm.loop.wrap_state`), so that a vehicle that turned over once more is
-        where it was: inside the same safe and goal boxes. A system without the
-        attribute has none.
+        where it was: inside the same safe and goal boxes. Boxes that constrain such a
+        component (safe, goal, unsafe, terminal) are read in that chart (plus the few
+        tenths a plan may move past its edge): an unsafe box on an angle must name its
+        range there. A system without the attribute has none.
     """
 
     name: str
