@@ -37,12 +37,10 @@ BOXES = {
 def simulate(policy, scn, wind, x, t_end: float, dt: float):
     """Paths of the closed loop from the rows of ``x``; returns (entered an unsafe box,
     inside the safe box at the end, lowest altitude)."""
-    a_g = scn.system_obj().params.a_g
+    system = scn.system_obj()
 
-    def f(s, u):
-        w = wind(s[:, 2:3])
-        return np.stack([s[:, 1], -u[:, 0] * np.sin(s[:, 4]) + w[:, 0], s[:, 3],
-                         u[:, 0] * np.cos(s[:, 4]) - a_g + w[:, 1], s[:, 5], u[:, 1]], 1)
+    def f(s, u):  # eq. (23) under the true wind
+        return system.f(s, u, wind(s[:, list(system.gp_inputs)]))
 
     hit = np.zeros(len(x), bool)
     low = x[:, 2].copy()
