@@ -24,7 +24,7 @@ from safemm.box import Box
 from safemm.planner import CostSpec, Planner, PlanResult, SearchConfig
 from safemm.reach import Tube, intersects_any
 from safemm.records import GPSnapshot, RunInfo, StepRecord
-from safemm.safety import make_safety
+from safemm.safety import make_safety, wrap_angle
 from safemm.tables import TabulatedBound
 
 __all__ = ["SAFETY", "Decision", "SafeController", "Episode", "build_episode", "run_scenario",
@@ -645,7 +645,7 @@ def wrap_state(system, x) -> np.ndarray:
     is the same physical state: the closed loop plans, checks and logs in that chart."""
     out = np.array(x, float)
     for i, period in getattr(system, "periodic", ()):
-        out[..., i] = (out[..., i] + 0.5 * period) % period - 0.5 * period
+        out[..., i] = wrap_angle(out[..., i], period)
     return out
 
 

@@ -40,9 +40,10 @@ from safemm.systems import System
 __all__ = ["Brake", "QuadReturn", "make_safety", "user_safety", "wrap_angle"]
 
 
-def wrap_angle(theta):
-    """``theta`` wrapped into ``[-pi, pi)`` (rad)."""
-    return (np.asarray(theta, float) + np.pi) % (2 * np.pi) - np.pi
+def wrap_angle(theta, period: float = 2 * np.pi):
+    """``theta`` wrapped into ``[-period / 2, period / 2)`` (rad: ``[-pi, pi)``)."""
+    half = 0.5 * period
+    return (np.asarray(theta, float) + half) % period - half
 
 
 @dataclass(frozen=True)
