@@ -56,8 +56,8 @@ def unreachable(scn, max_steps: int):
     n = len(scn.x0)
     if scn.system == "car":  # (X, Y, psi, v): a pocket at X = 6.5 m, Y = 0 behind a wall
         dims, c, r, w = (0, 1), (6.5, 0.0), 0.1, 0.3
-    else:  # quadrotor (py, pz, ...): a pocket in the plane of its first two states
-        dims, c, r, w = (0, 1), tuple(scn.goal.center[:2]), 0.05, 0.2
+    else:  # quadrotor (y, vy, z, ...): a pocket in the (y, z) plane around the goal's centre
+        dims, c, r, w = (0, 2), tuple(scn.goal.center[[0, 2]]), 0.05, 0.2
     lo, hi = scn.goal.lo.copy(), scn.goal.hi.copy()
     for d, cd in zip(dims, c):
         lo[d], hi[d] = cd - r, cd + r

@@ -459,12 +459,20 @@ SAFEMM = [sys.executable, "-m", "safemm.cli"]
 
 @pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_foxglove_flag_serves_live_and_stops_on_a_signal(tmp_path, sig, status):
+    from safemm.scenario import load_scenario, scenario_to_toml
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from bench_long_run import unreachable
+
     mcap = tmp_path / "run.mcap"
     env = dict(os.environ, NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1", MUJOCO_GL="egl")
-    # the MuJoCo quadrotor (about 0.4 s a step here): still flying when the signal comes
+    # the MuJoCo quadrotor with its goal walled in: still flying when the signal comes,
+    # however fast the machine (the shipped seed reaches the goal in 69 steps)
+    scn_path = tmp_path / "walled.toml"
+    scn_path.write_text(scenario_to_toml(unreachable(load_scenario("quad"), 5000)))
     proc = subprocess.Popen(
-        SAFEMM + ["run", "quad", "--steps", "200", "--no-rrd", "--no-frames", "--mcap", str(mcap), "--foxglove", "0",
-                  "--no-progress"],
+        SAFEMM + ["run", "--scenario", str(scn_path), "--steps", "5000", "--no-rrd", "--no-frames",
+                  "--mcap", str(mcap), "--foxglove", "0", "--no-progress"],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
     )
     try:
