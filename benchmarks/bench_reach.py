@@ -6,8 +6,11 @@ The quadrotor's tube over its horizon (5 steps x 8 sub-steps) and the car's (4 x
 sequence and 1024 at once, certified integrator on the certified GP bound (cell tables),
 numpy implementation vs the compiled (numba) twin with 1 and 2 threads in both layouts
 (``aos``: one sequence at a time, version 1's kernel; ``soa``: blocks of
-``_kernels.BLOCK`` sequences, the loop over sequences innermost), and the paper's RK4
-(numpy) for reference. Prints medians and the ratios to the numpy certified baseline and
+``_kernels.BLOCK`` sequences, the loop over sequences innermost), the ``scored`` kernel
+the planner runs (``soa`` fused with the scoring against the goal and the unsafe boxes:
+no tube written, ``_kernels.run_scored``; its ``x aos`` column compares it with the
+per-sequence rollout followed by the scoring pass), and the paper's RK4 (numpy) for
+reference. Prints medians and the ratios to the numpy certified baseline and
 to the per-sequence (``aos``) kernel, all measured in the same run; the two layouts are
 timed alternately, repeat by repeat, so that load from other processes hits both alike
 (the medians are still only as good as the machine is quiet: run with more repeats on a
@@ -25,8 +28,9 @@ from threadpoolctl import threadpool_limits
 import safemm.reach as reach
 from safemm import Box, _kernels
 from safemm.gp import GPLearner
+from safemm.loop import build_episode
 from safemm.plants import ReferenceWind, reference_ice
-from safemm.reach import reach_tube
+from safemm.reach import reach_tube, rollout_scores
 from safemm.scenario import load_scenario
 from safemm.tables import TabulatedBound
 
@@ -61,23 +65,27 @@ def _time(fn, repeats):
     return float(np.median(ts)), float(np.min(ts))
 
 
-def _time_layouts(fn, repeats):
-    """Median and best time of ``fn`` under each kernel layout, the layouts alternating."""
-    ts = {layout: [] for layout in _kernels.LAYOUTS}
+def _time_layouts(fns, repeats):
+    """Median and best time of each of ``fns`` (name -> (layout, callable)) under its
+    kernel layout, alternating repeat by repeat. Each keeps its last result alive while
+    it runs again, as the planner keeps its best candidate's tube: a kernel that writes
+    its tubes then writes to memory that is not in the cache."""
+    ts = {name: [] for name in fns}
+    keep = {}
     default = _kernels.LAYOUT
     try:
-        for layout in ts:
+        for name, (layout, fn) in fns.items():
             _kernels.LAYOUT = layout
-            fn()
+            keep[name] = fn()
         for _ in range(repeats):
-            for layout in ts:
+            for name, (layout, fn) in fns.items():
                 _kernels.LAYOUT = layout
                 t0 = time.perf_counter()
-                fn()
-                ts[layout].append(time.perf_counter() - t0)
+                keep[name] = fn()
+                ts[name].append(time.perf_counter() - t0)
     finally:
         _kernels.LAYOUT = default
-    return {layout: (float(np.median(t)), float(np.min(t))) for layout, t in ts.items()}
+    return {name: (float(np.median(t)), float(np.min(t))) for name, t in ts.items()}
 
 
 def main() -> None:
@@ -91,6 +99,7 @@ def main() -> None:
     for name in ("quad_paper", "car_paper"):
         scn, system, table, U = _setup(name)
         x0 = Box.point(scn.x0)
+        spec = build_episode(scn).planner._spec("goal")
         for n in (1, 1024):
             u = U[:n]
 
@@ -98,12 +107,17 @@ def main() -> None:
                 return lambda: reach_tube(system, table, x0, u, scn.h, scn.substeps, method,
                                           backend=backend)
 
+            def run_scored():
+                return rollout_scores(system, table, x0, u, scn.h, scn.substeps, spec)
+
             base = _time(run("numpy"), max(2, args.repeats // 2))
             rows = [("numpy certified", base, None)]
             base = base[0]
             for threads in (1, 2):
                 numba.set_num_threads(threads)
-                ts = _time_layouts(run("compiled"), args.repeats)
+                ts = _time_layouts({"aos": ("aos", run("compiled")),
+                                    "soa": ("soa", run("compiled")),
+                                    "scored": ("soa", run_scored)}, args.repeats)
                 for layout, t in ts.items():
                     rows.append((f"compiled {layout}, {threads} thread(s)", t, ts["aos"]))
             rows.append(("numpy rk4 (paper)", _time(run("numpy", "rk4"), max(2, args.repeats // 2)),

@@ -402,7 +402,7 @@ def _emb_quad(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi):
         shi[5, lane] = ub[1, lane] + res[5]
 
 
-def make_block(emb, pre, naux, cache=False):
+def make_block(emb, pre, naux, scored=False):
     """The structure-of-arrays certified rollout of one block, for an embedding.
 
     ``emb(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi)`` writes both corners of eq. (10)
@@ -418,11 +418,26 @@ def make_block(emb, pre, naux, cache=False):
     from a declared system's graph (:mod:`safemm.codegen`).
 
     Returns the compiled ``block(s0, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
-    max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert)``. The
-    parallel driver that calls it is cached with it inside; ``cache`` also caches the
-    block by itself (the hand-written ones, so that ``safemm.cli.kernel_cache_cold``
-    finds every kernel of this module in numba's cache; a generated block lives in its
-    driver's cache only, beside its generated file)."""
+    max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert, spec, viol,
+    cost, cen)``. The block is not cached by itself: it lives in the cache of the parallel
+    driver that calls it (``_rollout_soa``, ``_rollout_scored``, a generated module's
+    ``rollout``). Every block is a closure of the same function, so numba would keep them
+    all in one cache index, which processes that compile different blocks at the same time
+    (a campaign's workers on a cold cache) can overwrite with each other's entries. Seen
+    while the blocks were cached: after the Ray campaign test had compiled them in two
+    workers, the car's rollout in the test process gave boxes that failed the per-sequence
+    kernel's and the plant's checks.
+
+    With ``scored`` (a compile-time switch) the block writes no tube: it scores each
+    sequence as it goes, the operations of :func:`_score` in the same order (so the same
+    violation and cost bit for bit), and writes ``viol``, ``cost``, ``cert`` and, when
+    ``cen`` has a row per sequence, the centres of the boxes at the control-step ends
+    (``(N, D + 1, n)``, what eq. (22)'s information cost reads). ``spec`` is the scoring
+    problem, ``(t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, mode, alt)`` as
+    :func:`_score` takes it. Without ``scored`` those four are ignored (pass
+    :func:`_unscored`'s). The tubes of the candidates the planner keeps are rolled out again
+    by the plain block, which gives the same boxes (each lane's arithmetic does not
+    depend on the other lanes of its block)."""
 
     @njit(error_model="numpy", inline="always")
     def slopes(prm, gpi, tab1, tab2, lo, hi, ub, aux, res, slo, shi, zlo, zhi, wlo, whi, ia,
@@ -438,9 +453,65 @@ def make_block(emb, pre, naux, cache=False):
                    wlo, whi, ia, ib, ik, inb)
         emb(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi)
 
-    @njit(error_model="numpy", cache=cache)
+    @njit(error_model="numpy", inline="always")
+    def node(spec, lo, hi, fin, cst, cen, s0, lanes, d, n):
+        """Cost of eq. (21) or the altitude cost at the control-step end ``d`` (boxes
+        ``lo, hi``; ``fin``: lanes whose tube is still finite), the operations of
+        :func:`_score`; the centres into ``cen`` when it has rows."""
+        t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, mode, alt = spec
+        if mode == 0:  # eq. (21)
+            acc = np.zeros(BLOCK)
+            for ii in range(dims.shape[0]):
+                i = dims[ii]
+                for lane in range(BLOCK):
+                    a = lo[i, lane] if fin[lane] else -np.inf
+                    b = hi[i, lane] if fin[lane] else np.inf
+                    e = 0.5 * (a + b) - centre[i]
+                    acc[lane] += e * e
+            for lane in range(BLOCK):
+                cst[lane] += math.sqrt(acc[lane])
+        else:  # altitude explore cost
+            for lane in range(BLOCK):
+                a = lo[alt, lane] if fin[lane] else -np.inf
+                b = hi[alt, lane] if fin[lane] else np.inf
+                cst[lane] -= 0.5 * (a + b)
+        if cen.shape[0] > 0:
+            for lane in range(lanes):
+                for i in range(n):
+                    a = lo[i, lane] if fin[lane] else -np.inf
+                    b = hi[i, lane] if fin[lane] else np.inf
+                    cen[s0 + lane, d, i] = 0.5 * (a + b)
+
+    @njit(error_model="numpy", inline="always")
+    def path(spec, lo, hi, fin, tot, depth, worst, n):
+        """Adds the depth of the worst overlap of the path box ``[lo, hi]`` (``(-inf,
+        inf)`` where ``fin`` is false) with an unsafe box to ``tot``, as :func:`_score`."""
+        t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, mode, alt = spec
+        for lane in range(BLOCK):
+            worst[lane] = -np.inf
+        for k in range(u_lo.shape[0]):
+            for lane in range(BLOCK):
+                depth[lane] = np.inf
+            for i in range(n):
+                if u_w[k, i] < np.inf:
+                    sc = u_w[k, i] if u_w[k, i] > 0 else 1.0
+                    ul = u_lo[k, i]
+                    uh = u_hi[k, i]
+                    for lane in range(BLOCK):
+                        a = lo[i, lane] if fin[lane] else -np.inf
+                        b = hi[i, lane] if fin[lane] else np.inf
+                        dd = min(b - ul, uh - a) / sc
+                        depth[lane] = dd if dd < depth[lane] else depth[lane]
+            for lane in range(BLOCK):
+                hit = depth[lane] + 1e-3
+                deeper = (depth[lane] >= 0) & (hit > worst[lane])
+                worst[lane] = hit if deeper else worst[lane]
+        for lane in range(BLOCK):
+            tot[lane] = tot[lane] + worst[lane] if worst[lane] > 0 else tot[lane]
+
+    @njit(error_model="numpy")
     def block(s0, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res, max_iter, guess_pad,
-              contractions, out_lo, out_hi, enc_lo, enc_hi, cert):
+              contractions, out_lo, out_hi, enc_lo, enc_hi, cert, spec, viol, cost, cen):
         """Certified rollout of sequences ``s0 .. s0 + BLOCK - 1`` at once: :func:`_one`
         per lane, with the lane loop innermost and per-lane masks in place of its
         branches. A lane that has verified keeps its enclosure, so re-evaluating it while
@@ -481,9 +552,17 @@ def make_block(emb, pre, naux, cache=False):
         for lane in range(lanes):
             s = s0 + lane
             cert[s] = True
-            for i in range(n):
-                out_lo[s, 0, i] = x0lo[i]
-                out_hi[s, 0, i] = x0hi[i]
+            if not scored:
+                for i in range(n):
+                    out_lo[s, 0, i] = x0lo[i]
+                    out_hi[s, 0, i] = x0hi[i]
+        if scored:
+            tot = np.zeros(BLOCK)
+            cst = np.zeros(BLOCK)
+            depth = np.empty(BLOCK)
+            worst = np.empty(BLOCK)
+            fin = np.empty(BLOCK, np.bool_)
+            node(spec, xlo, xhi, alive, cst, cen, s0, lanes, 0, n)
         for j in range(D * S):
             if j % S == 0:
                 d = j // S
@@ -549,8 +628,12 @@ def make_block(emb, pre, naux, cache=False):
                         clo[i, lane] = c_lo
                         chi[i, lane] = c_hi
                         ok[lane] = ok[lane] & (c_lo >= elo[i, lane]) & (c_hi <= ehi[i, lane])
+            if scored:
+                for lane in range(BLOCK):
+                    fin[lane] = alive[lane] & ok[lane]
+                path(spec, clo, chi, fin, tot, depth, worst, n)
             for lane in range(lanes):
-                if not alive[lane]:
+                if scored or not alive[lane]:
                     continue
                 s = s0 + lane
                 if ok[lane]:
@@ -574,12 +657,46 @@ def make_block(emb, pre, naux, cache=False):
                     xhi[i, lane] = xhi[i, lane] + tau * shi[i, lane] if step else xhi[i, lane]
             for lane in range(BLOCK):
                 alive[lane] = alive[lane] & ok[lane]
+            if scored and (j + 1) % S == 0:
+                node(spec, xlo, xhi, alive, cst, cen, s0, lanes, (j + 1) // S, n)
+        if scored:
+            t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, mode, alt = spec
+            for lane in range(lanes):
+                v = 0.0
+                for i in range(n):
+                    if t_w[i] < np.inf:
+                        w = t_w[i] if t_w[i] > 0 else 1.0
+                        a = xlo[i, lane] if alive[lane] else -np.inf
+                        b = xhi[i, lane] if alive[lane] else np.inf
+                        v += (max(t_lo[i] - a, 0.0) + max(b - t_hi[i], 0.0)) / w
+                if not (v < 1e300):
+                    v = 1e6
+                t = tot[lane]
+                if not (t < 1e300):
+                    t = 1e6
+                v += t
+                if not alive[lane]:
+                    v += 1e6
+                viol[s0 + lane] = v
+                cost[s0 + lane] = cst[lane]
+                cert[s0 + lane] = alive[lane]
 
     return block
 
 
-_block_car = make_block(_emb_car, _pre_car, 2, cache=True)
-_block_quad = make_block(_emb_quad, _pre_none, 0, cache=True)
+_block_car = make_block(_emb_car, _pre_car, 2)
+_block_quad = make_block(_emb_quad, _pre_none, 0)
+_block_car_scored = make_block(_emb_car, _pre_car, 2, scored=True)
+_block_quad_scored = make_block(_emb_quad, _pre_none, 0, scored=True)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _unscored():
+    """The scoring arguments of an unscored block (:func:`make_block`): empty arrays."""
+    z1 = np.zeros(0)
+    z2 = np.zeros((0, 0))
+    spec = (z1, z1, z1, z2, z2, z2, z1, np.zeros(0, np.int64), 0, 0)
+    return spec, z1, z1, np.zeros((0, 0, 0))
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
@@ -595,22 +712,73 @@ def _rollout_soa(code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_ite
         nb += 1
         rest = 0
     A = np.zeros((1, 1, 1))
+    spec, viol, cost, cen = _unscored()
     for t in prange(nb + rest):
         if t < nb:
             if code == CAR:
                 _block_car(t * BLOCK, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
                            max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi,
-                           cert)
+                           cert, spec, viol, cost, cen)
             else:
                 _block_quad(t * BLOCK, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
                             max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi,
-                            cert)
+                            cert, spec, viol, cost, cen)
         else:
             _one(nb * BLOCK + t - nb, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res,
                  max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert)
 
 
 LAYOUTS = {"aos": _rollout, "soa": _rollout_soa}
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def _rollout_scored(code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter,
+                    guess_pad, contractions, cert, spec, viol, cost, cen):
+    """Scored blocks (:func:`make_block` with ``scored``): every block, a partial last one
+    included, since no tube is written for it."""
+    A = np.zeros((1, 1, 1))
+    none = np.zeros((0, 0, 0))
+    for t in prange((U.shape[0] + BLOCK - 1) // BLOCK):
+        if code == CAR:
+            _block_car_scored(t * BLOCK, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
+                              max_iter, guess_pad, contractions, none, none, none, none, cert,
+                              spec, viol, cost, cen)
+        else:
+            _block_quad_scored(t * BLOCK, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
+                               max_iter, guess_pad, contractions, none, none, none, none, cert,
+                               spec, viol, cost, cen)
+
+
+def run_scored(code, prm, gp_inputs, table, x0lo, x0hi, U, substeps, tau, residual, max_iter,
+               guess_pad, contractions, spec, centres=False):
+    """The certified rollout of :func:`run` fused with the planner's scoring: returns
+    ``viol, cost, certified, cen`` without writing any tube.
+
+    ``spec = (t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, mode, alt)`` is the problem
+    :func:`_score` scores; ``viol`` and ``cost`` are the values :func:`_score` gives on the
+    tube of :func:`run` (the same operations in the same order, ``tests/test_kernels_soa.py``
+    compares them bit for bit). ``cen`` holds the centres of the boxes at the control-step
+    ends, ``(N, D + 1, n)``, when ``centres`` (else an empty array)."""
+    N, D = U.shape[0], U.shape[1]
+    n = x0lo.shape[0]
+    t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, mode, alt = spec
+    spec = (np.asarray(t_lo, np.float64), np.asarray(t_hi, np.float64),
+            np.asarray(t_w, np.float64), np.asarray(u_lo, np.float64).reshape(-1, n),
+            np.asarray(u_hi, np.float64).reshape(-1, n),
+            np.asarray(u_w, np.float64).reshape(-1, n), np.asarray(centre, np.float64),
+            np.asarray(dims, np.int64), int(mode), int(alt))
+    viol = np.empty(N)
+    cost = np.empty(N)
+    cert = np.empty(N, dtype=np.bool_)
+    cen = np.empty((N, D + 1, n)) if centres else np.empty((0, 0, 0))
+    tab1, tab2 = table_args(table)
+    _rollout_scored(
+        code, np.asarray(prm, dtype=np.float64), np.asarray(gp_inputs, dtype=np.int64), tab1,
+        tab2, x0lo, x0hi, np.ascontiguousarray(U, dtype=np.float64), int(substeps),
+        float(tau), residual, int(max_iter), float(guess_pad), int(contractions), cert, spec,
+        viol, cost, cen,
+    )
+    return viol, cost, cert, cen
 
 
 def table_args(table):

@@ -623,7 +623,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from safemm._kernels import BLOCK, make_block
+from safemm._kernels import BLOCK, _unscored, make_block
 from safemm.codegen import (
     _abs_range,
     _cos_range,
@@ -661,9 +661,11 @@ _block = make_block(_emb, _pre, NAUX)
 @njit(cache=True, error_model="numpy", parallel=True)
 def rollout(prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res, max_iter, guess_pad,
             contractions, out_lo, out_hi, enc_lo, enc_hi, cert):
+    spec, viol, cost, cen = _unscored()
     for t in prange((U.shape[0] + BLOCK - 1) // BLOCK):
         _block(t * BLOCK, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res, max_iter,
-               guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert)
+               guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert, spec, viol,
+               cost, cen)
 
 
 @njit(cache=True, error_model="numpy")

@@ -538,9 +538,7 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
     bound = _bound_for(ep)
     # Load (or compile) the rollout kernels now, so that the first step's planning time
     # measures planning and not the JIT.
-    ep.planner.evaluate(np.array(scn.x0, float), bound,
-                        np.broadcast_to(scn.input_box.center, (2, scn.horizon, ep.system.m)),
-                        "goal", lambda z: ep.gp.predict(z)[1])
+    ep.planner.warm_up(np.array(scn.x0, float), bound, lambda z: ep.gp.predict(z)[1])
     snap0 = _snapshot(ep, None, None, bound)
     loggers = list(loggers(ep.info, snap0) if callable(loggers) else loggers)
     limit = scn.max_steps if steps is None else int(steps)

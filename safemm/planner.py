@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from safemm.box import Box, as_vector
-from safemm.reach import DisturbanceBound, Tube, reach_tube
+from safemm.reach import DisturbanceBound, Tube, reach_tube, rollout_scores
 from safemm.systems import System
 from safemm.tables import TabulatedBound
 
@@ -314,8 +314,11 @@ class Planner:
 
     def objective(self, tube: Tube, mode: str, sd_fn: Callable | None) -> np.ndarray:
         """Cost of each sequence, shape (N,): eq. (21) for ``"goal"``, else the explore cost."""
-        lo, hi = tube.step_lo, tube.step_hi
-        c = 0.5 * (lo + hi)
+        return self._cost(0.5 * (tube.step_lo + tube.step_hi), mode, sd_fn)
+
+    def _cost(self, c, mode: str, sd_fn: Callable | None) -> np.ndarray:
+        """:meth:`objective` from the centres ``c`` (``(N, D + 1, n)``) of the boxes at the
+        control-step ends."""
         if mode == "goal":
             dist = np.linalg.norm(c[..., self._goal_dims] - self._cgoal[self._goal_dims], axis=-1)
             return np.sum(dist, axis=-1)  # eq. (21)
@@ -353,33 +356,43 @@ class Planner:
         ext = Box(np.nanmin(both, axis=0), np.nanmax(both, axis=0))
         return GeodesicDistance(self.goal, self.unsafe, dims, ext)
 
+    def _target(self, mode: str) -> Box:
+        if mode == "goal":
+            return self.goal
+        return (self.region or self._free) if self.certifier is not None else self.safe
+
+    def _compiled(self, bound) -> bool:
+        """Whether rollouts against ``bound`` run the hand-written compiled kernel."""
+        return (
+            self.search.integrator == "certified" and hasattr(self.system, "kernel")
+            and isinstance(bound, TabulatedBound)
+        )
+
+    def _spec(self, mode: str) -> tuple:
+        """The scoring problem of ``mode`` as :func:`safemm._kernels._score` takes it."""
+        target = self._target(mode)
+        return (target.lo, target.hi, target.width, self._ugo, self._ugh,
+                self._ugh - self._ugo, self._cgoal, self._goal_dims.astype(np.int64),
+                0 if mode == "goal" else 1, int(self.cost.altitude_index))
+
     def evaluate(self, x, bound, batch, mode: str, sd_fn=None):
         """Roll out ``batch`` (``(N, D, m)``) and score it against ``mode``'s target.
 
         Returns ``(tube, violation, cost)``; ``cost`` is ``inf`` where infeasible. Uses
         the compiled scoring twin when the rollout ran compiled.
         """
-        if mode == "goal":
-            target = self.goal
-        else:
-            target = (self.region or self._free) if self.certifier is not None else self.safe
+        target = self._target(mode)
         tube = self.rollout(x, bound, batch)
-        compiled = (
-            tube.method == "certified" and hasattr(self.system, "kernel")
-            and isinstance(bound, TabulatedBound)
-        )
-        if compiled:
+        if self._compiled(bound):
             from safemm import _kernels
 
             plo, phi = tube.path_boxes()
             viol = np.empty(len(batch))
             cost = np.empty(len(batch))
-            code = 0 if mode == "goal" else 1
+            t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, code, alt = self._spec(mode)
             _kernels._score(
-                tube.lo, tube.hi, plo, phi, tube.certified, target.lo, target.hi,
-                target.width, self._ugo, self._ugh, self._ugh - self._ugo, self._cgoal,
-                self._goal_dims.astype(np.int64), self.substeps, code,
-                int(self.cost.altitude_index), viol, cost,
+                tube.lo, tube.hi, plo, phi, tube.certified, t_lo, t_hi, t_w, u_lo, u_hi, u_w,
+                centre, dims, self.substeps, code, alt, viol, cost,
             )
             feas = viol <= 0.0
             if mode == "explore" and self.cost.explore == "info":
@@ -394,6 +407,44 @@ class Planner:
         if feas.any():
             cost[feas] = self.objective(tube.select(feas), mode, sd_fn)
         return tube, viol, cost
+
+    def warm_up(self, x, bound, sd_fn=None) -> None:
+        """Load (or compile) every rollout kernel a solve from ``x`` may call, so that the
+        first step's planning time measures planning and not numba's JIT or its cache."""
+        batch = np.broadcast_to(self.input_box.center, (2, self.horizon, self.system.m)).copy()
+        info = self.cost.explore == "info" and sd_fn is None
+        for mode in ("goal",) if info else ("goal", "explore"):
+            self.evaluate(x, bound, batch, mode, sd_fn)
+            self._score_batch(x, bound, batch, mode, sd_fn)
+
+    def _score_batch(self, x, bound, batch, mode: str, sd_fn=None):
+        """:meth:`evaluate` without the batch's tube: ``(violation, cost, tubes)``, where
+        ``tubes(idx)`` rolls out ``batch[idx]`` again (an index array) for the candidates
+        that are kept.
+
+        With the compiled kernel the rollout and the scoring run fused
+        (:func:`safemm._kernels.run_scored`): no tube of the ``N`` candidates is written,
+        only their scores, the same values :meth:`evaluate` gives bit for bit
+        (``tests/test_kernels_scored.py``); the kept ones' tubes are again the same boxes."""
+        if not self._compiled(bound):
+            tube, viol, cost = self.evaluate(x, bound, batch, mode, sd_fn)
+            return viol, cost, tube.select
+        info = mode == "explore" and self.cost.explore == "info"
+        viol, cost, _, cen = rollout_scores(
+            self.system, bound, Box.point(x), batch, self.h, self.substeps, self._spec(mode),
+            residual=self.residual, centres=info,
+        )
+        feas = viol <= 0.0
+        if info:
+            cost = np.full(len(batch), np.inf)
+            if feas.any():
+                cost[feas] = self._cost(cen[feas], mode, sd_fn)
+        cost = np.where(feas, cost, np.inf)
+
+        def tubes(idx):
+            return self.rollout(x, bound, batch[np.atleast_1d(idx)])
+
+        return viol, cost, tubes
 
     # -- search -------------------------------------------------------------------------
     def solve(
@@ -456,16 +507,16 @@ class Planner:
                     extra = []
                 if best[2] is not None:
                     batch[-1] = best[2]
-                tube, viol, cost = self.evaluate(x, bound, batch, mode, sd_fn)
+                viol, cost, tubes = self._score_batch(x, bound, batch, mode, sd_fn)
                 evaluated += len(batch)
                 if returns:
-                    self._keep_feasible(pool, batch, tube, viol, cost)
+                    self._keep_feasible(pool, batch, tubes, viol, cost)
                 # Lexicographic score: feasible first (by cost), then by violation.
                 order = np.lexsort((cost, viol))
                 i = order[0]
                 if (viol[i], cost[i]) < best[:2]:
                     best = (viol[i], cost[i], batch[i].copy())
-                    best_tube = tube.select(i)
+                    best_tube = tubes(np.array([i]))
                 if best[0] <= 0 and found_at is None:
                     found_at = r_it
                 if found_at is not None and r_it - found_at >= cfg.stop_after_feasible:
@@ -518,13 +569,20 @@ class Planner:
     """Rounds of the ``certify_top`` cheapest candidates tried, before a last round of the
     gentlest ones (smallest final box and final speed)."""
 
-    def _keep_feasible(self, pool: dict, batch, tube, viol, cost) -> None:
-        """Add the batch's feasible candidates to ``pool`` (the cheapest :data:`POOL`)."""
+    def _keep_feasible(self, pool: dict, batch, tubes, viol, cost) -> None:
+        """Add the batch's feasible candidates to ``pool`` (the cheapest :data:`POOL`);
+        ``tubes(idx)`` gives the tubes of ``batch[idx]`` (:meth:`_score_batch`)."""
         feas = np.flatnonzero(viol <= 0.0)
+        new = {}
         for i in feas[np.argsort(cost[feas], kind="stable")][: self.POOL]:
             key = batch[i].tobytes()
-            if key not in pool:
-                pool[key] = (float(cost[i]), batch[i].copy(), tube.select(int(i)))
+            if key not in pool and key not in new:
+                new[key] = int(i)
+        if new:
+            idx = np.fromiter(new.values(), dtype=np.int64, count=len(new))
+            tube = tubes(idx)
+            for k, (key, i) in enumerate(new.items()):
+                pool[key] = (float(cost[i]), batch[i].copy(), tube.select(k))
         if len(pool) > self.POOL:
             for key in sorted(pool, key=lambda k: pool[k][0])[self.POOL:]:
                 del pool[key]

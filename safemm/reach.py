@@ -291,6 +291,33 @@ def _rk4_substep(system, bound, lo, hi, u, tau, residual):
     return np.minimum(nlo, nhi), np.maximum(nlo, nhi)
 
 
+def _validated(system, box0, inputs, h, substeps, method, residual):
+    """The checks of :func:`reach_tube`; returns the inputs ``(N, D, m)``, ``substeps``
+    as an int and the residual vector (or None)."""
+    if not isinstance(box0, Box):
+        raise TypeError(f"box0 must be a Box, got {type(box0).__name__}")
+    if box0.dim != system.n:
+        raise ValueError(f"box0 has {box0.dim} components, the {system.name} has {system.n}")
+    if not np.all(np.isfinite(box0.stacked())):
+        raise ValueError(f"box0 must be bounded, got {box0}")
+    if not (np.isfinite(h) and h > 0):
+        raise ValueError(f"h must be positive and finite, got {h!r}")
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    if method == "certified" and not system.diagonal_free:
+        raise ValueError(
+            f"the certified integrator needs a diagonal-free decomposition; {system.name} "
+            "declares diagonal_free=False (use method='rk4')"
+        )
+    r = None
+    if residual is not None:
+        r = as_vector(residual, "residual", system.n)
+        if np.any(r < 0):
+            raise ValueError(f"residual must be non-negative, got {r.tolist()}")
+    u = _check_inputs(system, inputs)
+    return u, int(substeps), r
+
+
 def reach_tube(
     system: System,
     bound: DisturbanceBound,
@@ -352,29 +379,8 @@ def reach_tube(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
-    if not isinstance(box0, Box):
-        raise TypeError(f"box0 must be a Box, got {type(box0).__name__}")
-    if box0.dim != system.n:
-        raise ValueError(f"box0 has {box0.dim} components, the {system.name} has {system.n}")
-    if not np.all(np.isfinite(box0.stacked())):
-        raise ValueError(f"box0 must be bounded, got {box0}")
-    if not (np.isfinite(h) and h > 0):
-        raise ValueError(f"h must be positive and finite, got {h!r}")
-    if int(substeps) != substeps or substeps < 1:
-        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
-    if method == "certified" and not system.diagonal_free:
-        raise ValueError(
-            f"the certified integrator needs a diagonal-free decomposition; {system.name} "
-            "declares diagonal_free=False (use method='rk4')"
-        )
-    r = None
-    if residual is not None:
-        r = as_vector(residual, "residual", system.n)
-        if np.any(r < 0):
-            raise ValueError(f"residual must be non-negative, got {r.tolist()}")
-    u = _check_inputs(system, inputs)
+    u, substeps, r = _validated(system, box0, inputs, h, substeps, method, residual)
     n_seq, n_act, _ = u.shape
-    substeps = int(substeps)
     n_sub = n_act * substeps
     tau = h / substeps
     t = np.arange(n_sub + 1) * tau
@@ -438,6 +444,38 @@ def reach_tube(
         lo[bad, 1:], hi[bad, 1:] = -np.inf, np.inf
         enc_lo[bad], enc_hi[bad] = -np.inf, np.inf
     return Tube(lo, hi, enc_lo, enc_hi, certified, t, substeps, method)
+
+
+def rollout_scores(system: System, bound, box0: Box, inputs, h: float, substeps: int, spec,
+                   *, residual=None, max_iter: int = 8, centres: bool = False):
+    """The certified tube of :func:`reach_tube` (compiled backend, a built-in system's
+    kernel and a :class:`safemm.tables.TabulatedBound`) scored as it is rolled out,
+    without writing the tube: :func:`safemm._kernels.run_scored`.
+
+    ``spec = (t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, mode, alt)`` is the planner's
+    problem: the target box (corners and widths), the unsafe boxes' corners and widths
+    (``(U, n)``; ``inf`` width for a free component), the goal centre and the dims of
+    eq. (21), ``mode`` 0 for eq. (21) and 1 for the altitude cost of component ``alt``.
+
+    Returns ``(violation, cost, certified, cen)``, each ``(N,)`` but ``cen``: the values
+    :func:`safemm._kernels._score` gives on :func:`reach_tube`'s tube of the same inputs,
+    bit for bit; ``cen`` (``(N, D + 1, n)`` with ``centres``, else empty) the centres of
+    the boxes at the control-step ends. Raises as :func:`reach_tube` does, and
+    ``ValueError`` when the compiled kernel does not apply.
+    """
+    u, substeps, r = _validated(system, box0, inputs, h, substeps, "certified", residual)
+    if not (isinstance(bound, TabulatedBound) and hasattr(system, "kernel")):
+        raise ValueError(
+            "scored rollouts need a TabulatedBound and a built-in system's compiled kernel"
+        )
+    from safemm import _kernels
+
+    code, prm = system.kernel()
+    res = np.zeros(system.n) if r is None else r
+    return _kernels.run_scored(
+        code, prm, system.gp_inputs, bound, box0.lo, box0.hi, u, substeps, h / substeps, res,
+        max_iter, GUESS_PAD, CONTRACTIONS, spec, centres,
+    )
 
 
 def intersects_any(lo, hi, unsafe: tuple[Box, ...] | list[Box]) -> np.ndarray:

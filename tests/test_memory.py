@@ -50,14 +50,17 @@ def test_plan_tube_shares_no_memory_with_any_batch(name, monkeypatch):
     scn = load_scenario(name)
     ep = build_episode(scn)
     batches = []
-    evaluate = type(ep.planner).evaluate
+    rollout = type(ep.planner).rollout
 
     def spy(self, *a, **kw):
-        out = evaluate(self, *a, **kw)
-        batches.append(out[0])
+        # every batch the planner rolls out: the candidates of an iteration, or those it
+        # keeps, rolled out again (a single kept sequence's rollout is its own tube)
+        out = rollout(self, *a, **kw)
+        if len(out.certified) > 1:
+            batches.append(out)
         return out
 
-    monkeypatch.setattr(type(ep.planner), "evaluate", spy)
+    monkeypatch.setattr(type(ep.planner), "rollout", spy)
     x = np.array(scn.x0, float)
     bound = _bound_for(ep)
 
@@ -65,7 +68,10 @@ def test_plan_tube_shares_no_memory_with_any_batch(name, monkeypatch):
         return ep.gp.predict(z)[1]
 
     results = [ep.planner.solve(x, bound, mode, sd_fn=sd) for mode in ("goal", "explore")]
-    assert batches and any(r.tube is not None for r in results)
+    assert any(r.tube is not None for r in results)
+    # the car's explore solve rolls its return pool out again in batches; the quadrotor's
+    # scored candidates have no tube at all
+    assert batches or name == "quad_paper"
     for r in results:
         if r.tube is None:
             continue
