@@ -453,7 +453,9 @@ def make_block(emb, pre, naux, scored=False):
                    wlo, whi, ia, ib, ik, inb)
         emb(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi)
 
-    @njit(error_model="numpy", inline="always")
+    plain = not scored  # both constants of the compiled block: numba prunes the other branch
+
+    @njit(error_model="numpy")
     def node(spec, lo, hi, fin, cst, cen, s0, lanes, d, n):
         """Cost of eq. (21) or the altitude cost at the control-step end ``d`` (boxes
         ``lo, hi``; ``fin``: lanes whose tube is still finite), the operations of
@@ -482,7 +484,7 @@ def make_block(emb, pre, naux, scored=False):
                     b = hi[i, lane] if fin[lane] else np.inf
                     cen[s0 + lane, d, i] = 0.5 * (a + b)
 
-    @njit(error_model="numpy", inline="always")
+    @njit(error_model="numpy")
     def path(spec, lo, hi, fin, tot, depth, worst, n):
         """Adds the depth of the worst overlap of the path box ``[lo, hi]`` (``(-inf,
         inf)`` where ``fin`` is false) with an unsafe box to ``tot``, as :func:`_score`."""
@@ -552,7 +554,7 @@ def make_block(emb, pre, naux, scored=False):
         for lane in range(lanes):
             s = s0 + lane
             cert[s] = True
-            if not scored:
+            if plain:
                 for i in range(n):
                     out_lo[s, 0, i] = x0lo[i]
                     out_hi[s, 0, i] = x0hi[i]
@@ -632,24 +634,25 @@ def make_block(emb, pre, naux, scored=False):
                 for lane in range(BLOCK):
                     fin[lane] = alive[lane] & ok[lane]
                 path(spec, clo, chi, fin, tot, depth, worst, n)
-            for lane in range(lanes):
-                if scored or not alive[lane]:
-                    continue
-                s = s0 + lane
-                if ok[lane]:
-                    for i in range(n):
-                        out_lo[s, j + 1, i] = xlo[i, lane] + tau * slo[i, lane]
-                        out_hi[s, j + 1, i] = xhi[i, lane] + tau * shi[i, lane]
-                        enc_lo[s, j, i] = clo[i, lane]
-                        enc_hi[s, j, i] = chi[i, lane]
-                else:
-                    cert[s] = False
-                    for jj in range(j, D * S):
+            if plain:
+                for lane in range(lanes):
+                    if not alive[lane]:
+                        continue
+                    s = s0 + lane
+                    if ok[lane]:
                         for i in range(n):
-                            out_lo[s, jj + 1, i] = -np.inf
-                            out_hi[s, jj + 1, i] = np.inf
-                            enc_lo[s, jj, i] = -np.inf
-                            enc_hi[s, jj, i] = np.inf
+                            out_lo[s, j + 1, i] = xlo[i, lane] + tau * slo[i, lane]
+                            out_hi[s, j + 1, i] = xhi[i, lane] + tau * shi[i, lane]
+                            enc_lo[s, j, i] = clo[i, lane]
+                            enc_hi[s, j, i] = chi[i, lane]
+                    else:
+                        cert[s] = False
+                        for jj in range(j, D * S):
+                            for i in range(n):
+                                out_lo[s, jj + 1, i] = -np.inf
+                                out_hi[s, jj + 1, i] = np.inf
+                                enc_lo[s, jj, i] = -np.inf
+                                enc_hi[s, jj, i] = np.inf
             for i in range(n):
                 for lane in range(BLOCK):
                     step = alive[lane] & ok[lane]
@@ -657,8 +660,9 @@ def make_block(emb, pre, naux, scored=False):
                     xhi[i, lane] = xhi[i, lane] + tau * shi[i, lane] if step else xhi[i, lane]
             for lane in range(BLOCK):
                 alive[lane] = alive[lane] & ok[lane]
-            if scored and (j + 1) % S == 0:
-                node(spec, xlo, xhi, alive, cst, cen, s0, lanes, (j + 1) // S, n)
+            if scored:
+                if (j + 1) % S == 0:
+                    node(spec, xlo, xhi, alive, cst, cen, s0, lanes, (j + 1) // S, n)
         if scored:
             t_lo, t_hi, t_w, u_lo, u_hi, u_w, centre, dims, mode, alt = spec
             for lane in range(lanes):
