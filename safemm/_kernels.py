@@ -402,7 +402,7 @@ def _emb_quad(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi):
         shi[5, lane] = ub[1, lane] + res[5]
 
 
-def make_block(emb, pre, naux, scored=False):
+def make_block(emb, pre, naux, scored=False, inline=False):
     """The structure-of-arrays certified rollout of one block, for an embedding.
 
     ``emb(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi)`` writes both corners of eq. (10)
@@ -428,6 +428,12 @@ def make_block(emb, pre, naux, scored=False):
     workers, the car's rollout in the test process gave boxes that failed the per-sequence
     kernel's and the plant's checks.
 
+    ``inline`` inlines the slopes (table query and ``emb``) at each of their three call
+    sites in the block: about 25 % faster rollouts and about three times the compile time
+    (measured: 3.9 against 4.8 us per quadrotor sequence scored, a generated car kernel's
+    test 77 against 22 s cold). The hand-written kernels, compiled once into the cache,
+    inline; the generated ones, compiled for every new graph, do not.
+
     With ``scored`` (a compile-time switch) the block writes no tube: it scores each
     sequence as it goes, the operations of :func:`_score` in the same order (so the same
     violation and cost bit for bit), and writes ``viol``, ``cost``, ``cert`` and, when
@@ -439,7 +445,7 @@ def make_block(emb, pre, naux, scored=False):
     by the plain block, which gives the same boxes (each lane's arithmetic does not
     depend on the other lanes of its block)."""
 
-    @njit(error_model="numpy", inline="always")
+    @njit(error_model="numpy", inline="always" if inline else "never")
     def slopes(prm, gpi, tab1, tab2, lo, hi, ub, aux, res, slo, shi, zlo, zhi, wlo, whi, ia,
                ib, ik, inb):
         origin, top, cell, cells, flo, fhi = tab1
@@ -688,10 +694,10 @@ def make_block(emb, pre, naux, scored=False):
     return block
 
 
-_block_car = make_block(_emb_car, _pre_car, 2)
-_block_quad = make_block(_emb_quad, _pre_none, 0)
-_block_car_scored = make_block(_emb_car, _pre_car, 2, scored=True)
-_block_quad_scored = make_block(_emb_quad, _pre_none, 0, scored=True)
+_block_car = make_block(_emb_car, _pre_car, 2, inline=True)
+_block_quad = make_block(_emb_quad, _pre_none, 0, inline=True)
+_block_car_scored = make_block(_emb_car, _pre_car, 2, scored=True, inline=True)
+_block_quad_scored = make_block(_emb_quad, _pre_none, 0, scored=True, inline=True)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
