@@ -160,6 +160,19 @@ def _emb(code, prm, gpi, tab1, tab2, lo, hi, u, res, slo, shi, zlo, zhi, wlo, wh
         shi[i] += res[i]
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _fail_from(s, j, out_lo, out_hi, enc_lo, enc_hi, cert):
+    """Sequence ``s`` failed to certify sub-step ``j``: flagged, and its boxes from there
+    on (nodes ``j + 1 ..``, enclosures ``j ..``) are ``[-inf, inf]``."""
+    cert[s] = False
+    for jj in range(j, enc_lo.shape[1]):
+        for i in range(enc_lo.shape[2]):
+            out_lo[s, jj + 1, i] = -np.inf
+            out_hi[s, jj + 1, i] = np.inf
+            enc_lo[s, jj, i] = -np.inf
+            enc_hi[s, jj, i] = np.inf
+
+
 @njit(cache=True, error_model="numpy")
 def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter, guess_pad,
          contractions, out_lo, out_hi, enc_lo, enc_hi, cert):
@@ -230,13 +243,7 @@ def _one(s, code, prm, gpi, tab1, tab2, x0lo, x0hi, U, S, tau, res, max_iter, gu
                 if not ok:
                     break
         if not ok:
-            cert[s] = False
-            for jj in range(j, D * S):
-                for i in range(n):
-                    out_lo[s, jj + 1, i] = -np.inf
-                    out_hi[s, jj + 1, i] = np.inf
-                    enc_lo[s, jj, i] = -np.inf
-                    enc_hi[s, jj, i] = np.inf
+            _fail_from(s, j, out_lo, out_hi, enc_lo, enc_hi, cert)
             return
         for i in range(n):
             out_lo[s, j + 1, i] = lo0[i] + tau * slo[i]
@@ -652,13 +659,7 @@ def make_block(emb, pre, naux, scored=False, inline=False):
                             enc_lo[s, j, i] = clo[i, lane]
                             enc_hi[s, j, i] = chi[i, lane]
                     else:
-                        cert[s] = False
-                        for jj in range(j, D * S):
-                            for i in range(n):
-                                out_lo[s, jj + 1, i] = -np.inf
-                                out_hi[s, jj + 1, i] = np.inf
-                                enc_lo[s, jj, i] = -np.inf
-                                enc_hi[s, jj, i] = np.inf
+                        _fail_from(s, j, out_lo, out_hi, enc_lo, enc_hi, cert)
             for i in range(n):
                 for lane in range(BLOCK):
                     step = alive[lane] & ok[lane]

@@ -412,9 +412,9 @@ class Planner:
         """Load (or compile) every rollout kernel a solve from ``x`` may call, so that the
         first step's planning time measures planning and not numba's JIT or its cache."""
         batch = np.broadcast_to(self.input_box.center, (2, self.horizon, self.system.m)).copy()
+        self.rollout(x, bound, batch)  # the kept candidates' tubes
         info = self.cost.explore == "info" and sd_fn is None
         for mode in ("goal",) if info else ("goal", "explore"):
-            self.evaluate(x, bound, batch, mode, sd_fn)
             self._score_batch(x, bound, batch, mode, sd_fn)
 
     def _score_batch(self, x, bound, batch, mode: str, sd_fn=None):
