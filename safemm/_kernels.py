@@ -409,7 +409,7 @@ def _emb_quad(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi):
         shi[5, lane] = ub[1, lane] + res[5]
 
 
-def make_block(emb, pre, naux, scored=False, inline=False):
+def make_block(emb, pre, naux, scored=False, inline=False, *, tag: str):
     """The structure-of-arrays certified rollout of one block, for an embedding.
 
     ``emb(prm, lo, hi, ub, aux, wlo, whi, res, slo, shi)`` writes both corners of eq. (10)
@@ -423,6 +423,9 @@ def make_block(emb, pre, naux, scored=False, inline=False):
     :mod:`safemm.reach`), is this skeleton's, shared by the
     hand-written kernels (:func:`_emb_car`, :func:`_emb_quad`) and the ones generated
     from a declared system's graph (:mod:`safemm.codegen`).
+
+    ``tag`` names the block's compiled functions apart from every other block's (one tag
+    per embedding and ``scored``; see the end of this function).
 
     Returns the compiled ``block(s0, prm, gpi, tab1, tab2, A, x0lo, x0hi, U, S, tau, res,
     max_iter, guess_pad, contractions, out_lo, out_hi, enc_lo, enc_hi, cert, spec, viol,
@@ -692,13 +695,21 @@ def make_block(emb, pre, naux, scored=False, inline=False):
                 cost[s0 + lane] = cst[lane]
                 cert[s0 + lane] = alive[lane]
 
+    # numba names a compiled function by its qualified name and a per-process counter, so
+    # the closures of two blocks compiled in different processes can get the same symbol;
+    # a process that loads both drivers from the cache then links one block's calls to
+    # the other's code (seen: a 4-state generated kernel ran a 2-state one's embedding and
+    # left two states of every box at 0). The tag makes every block's symbols its own.
+    for fn in (slopes, node, path, block):
+        fn.py_func.__qualname__ = f"{fn.py_func.__qualname__}_{tag}"
     return block
 
 
-_block_car = make_block(_emb_car, _pre_car, 2, inline=True)
-_block_quad = make_block(_emb_quad, _pre_none, 0, inline=True)
-_block_car_scored = make_block(_emb_car, _pre_car, 2, scored=True, inline=True)
-_block_quad_scored = make_block(_emb_quad, _pre_none, 0, scored=True, inline=True)
+_block_car = make_block(_emb_car, _pre_car, 2, inline=True, tag="car")
+_block_quad = make_block(_emb_quad, _pre_none, 0, inline=True, tag="quad")
+_block_car_scored = make_block(_emb_car, _pre_car, 2, scored=True, inline=True, tag="car_scored")
+_block_quad_scored = make_block(_emb_quad, _pre_none, 0, scored=True, inline=True,
+                                tag="quad_scored")
 
 
 @njit(cache=True, error_model="numpy", inline="always")

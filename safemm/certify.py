@@ -65,6 +65,9 @@ PAD = 1e-9
 """Relative pad on every slope (floating-point rounding is not directed)."""
 INVARIANT_SCALES = tuple(float(s) for s in 8.0 * 0.85 ** np.arange(14) if s >= 1.0)
 """Multiples of the smallest certified invariant box tried, largest first."""
+SEED_SHARES = (1.0, 0.5, 0.25, 0.1)
+"""Extents along one state, in its ``state_scale``, that seed a larger invariant box
+(:meth:`ReturnCertifier._seeded_invariant`), largest first."""
 INVARIANT_SLACK = 0.05
 """Share of the largest row's ``d`` added to every row in the invariant box's fixed-point
 iteration (``ReturnCertifier.invariant_box``), so that rows without a disturbance of their
@@ -92,6 +95,9 @@ class ReturnCertificate:
     final: Box | None
     """A box holding every state after the last node (the invariant box, or the car's
     rest region)."""
+    controller: object | None = None
+    """The safety controller the certificate holds for, when it is not the scenario's own
+    (a station's hover law, :mod:`safemm.hover`)."""
 
     def __bool__(self) -> bool:
         return bool(self.certified)
@@ -114,6 +120,10 @@ def _box_inward(m, d, r) -> bool:
     """``M r + d <= 0`` with the relative :data:`PAD` to spare: the whole-box Nagumo
     condition of :meth:`ReturnCertifier._box_condition`."""
     return bool(np.all(m @ r + d <= -PAD * (1.0 + np.abs(m) @ r + d)))
+
+
+NOT_NEEDED = "not proved: a box of a better rank was certified first"
+"""The reason of a box left unproved by :meth:`ReturnCertifier.certify`'s ``rank``."""
 
 
 def _failed(n: int, reason: str) -> ReturnCertificate:
@@ -163,10 +173,20 @@ class ReturnCertifier:
                 f"cannot certify {type(safety).__name__}: a safety controller needs a "
                 "closed_loop model (feedback law) or a stopping bound (brake)"
             )
+        if self.kind == "brake":
+            from safemm.brake import brake_refusal
+
+            why = brake_refusal(system, safety)
+            if why is not None:
+                raise ValueError(why)
         if coordinates not in ("law", "identity"):
             raise ValueError(f"coordinates must be 'law' or 'identity', got {coordinates!r}")
         self.coordinates = coordinates
         self._inv: list = []
+        self._last_seeded = None
+        self.reasons: dict = {}
+        """Reasons of the boxes not certified so far, counted by kind
+        (:func:`safemm.reasons.kind`)."""
         if self.kind == "law":
             self._setup_law()
 
@@ -209,6 +229,19 @@ class ReturnCertifier:
             g = t @ a @ v
             return np.where(eye, g, np.abs(g)) + np.abs(t) @ s_lin @ np.abs(v)
 
+        def shaping(t):
+            """The disturbance the invariant box is shaped for, in ``z``: the band's
+            channels at the equilibrium plus ``SLACK`` of the largest on every row, or,
+            where no channel acts there (``J_w = 0`` at ``x_e``: the unknown enters through
+            a state that vanishes at rest), a small one on every state (its scale only
+            normalises ``T``'s rows)."""
+            d = np.abs(t @ jw) @ dw
+            top = float(np.max(d)) if d.size else 0.0
+            if not top > 0:
+                d = 1e-3 * (np.abs(t) @ sc)
+                top = float(np.max(d))
+            return d + SLACK * top
+
         def hull(t_flat):
             t = t_flat.reshape(n, n)
             try:
@@ -218,8 +251,7 @@ class ReturnCertifier:
             m = metzler(t, v)
             if not np.all(np.isfinite(m)) or np.max(np.linalg.eigvals(m).real) >= -1e-3:
                 return 1e9
-            d = np.abs(t @ jw) @ dw
-            r = -np.linalg.solve(m, d + SLACK * np.max(d))
+            r = -np.linalg.solve(m, shaping(t))
             if np.any(r < 0):
                 return 1e9
             return float(np.max((np.abs(v) @ r) / sc))
@@ -267,8 +299,7 @@ class ReturnCertifier:
             # (the estimate's image in the states does not depend on this scaling)
             if self.coordinates == "law":
                 v = np.linalg.inv(t)
-                d = np.abs(t @ jw) @ dw
-                r = -np.linalg.solve(metzler(t, v), d + SLACK * np.max(d))
+                r = -np.linalg.solve(metzler(t, v), shaping(t))
                 t = t / r[:, None]
             _COORDINATES[key] = t
         v = np.linalg.inv(t)
@@ -289,12 +320,13 @@ class ReturnCertifier:
         var = variables(np.concatenate([xlo, wlo], 1), np.concatenate([xhi, whi], 1))
         return self._loop_jacobians(var[:n], var[n:])
 
-    def _loop_jacobians(self, xs, ws):
-        """The closed loop on the :class:`~safemm.interval.Dual` variables ``xs``, ``ws``:
-        its Jacobians split into the state and ``w`` columns, its ranges kept in
-        ``self._last_range``."""
+    def _loop_jacobians(self, xs, ws, out=None):
+        """The closed loop on the :class:`~safemm.interval.Dual` variables ``xs``, ``ws``
+        (or its values ``out`` there): its Jacobians split into the state and ``w``
+        columns, its ranges kept in ``self._last_range``."""
         n = len(xs)
-        out = self.safety.closed_loop(xs, ws, DUAL_OPS)
+        if out is None:
+            out = self.safety.closed_loop(xs, ws, DUAL_OPS)
         glo = np.stack([o.glo for o in out], axis=1)
         ghi = np.stack([o.ghi for o in out], axis=1)
         self._last_range = (np.stack([o.lo for o in out], 1), np.stack([o.hi for o in out], 1))
@@ -309,6 +341,23 @@ class ReturnCertifier:
         box's hull in ``x`` (where the roll law's range would reach its soft clip and
         its slope interval would drop to 0)."""
         return self._loop_jacobians(*affine_variables(zlo, zhi, self.x_e, self.V, wlo, whi))
+
+    def _jac_z_open(self, zlo, zhi, wlo, whi):
+        """:meth:`_jac_z` and :meth:`_valid` in one evaluation of the law, for a law with
+        ``open_loop(x, u, w, ops)`` (``x' = f(x, u, w)``, the closed loop being
+        ``open_loop(x, law(x), w)``) and no ``domain``: the inputs' ranges are those
+        :meth:`_valid` checks (the law does not depend on ``w``, whose variables add
+        nothing to them). None when the law has no ``open_loop`` or an input leaves ``U``
+        on some box (then the two are evaluated apart, the boxes where the model does
+        not hold replaced by the hover state)."""
+        open_loop = getattr(self.safety, "open_loop", None)
+        if open_loop is None or getattr(self.safety, "domain", None) is not None:
+            return None
+        xs, ws = affine_variables(zlo, zhi, self.x_e, self.V, wlo, whi)
+        u = self.safety.law(xs, DUAL_OPS)
+        if not self._in_u(u, len(zlo)).all():
+            return None
+        return self._loop_jacobians(xs, ws, open_loop(xs, list(u), ws, DUAL_OPS))
 
     def _x_box(self, zlo, zhi):
         c = 0.5 * (zlo + zhi)
@@ -331,12 +380,16 @@ class ReturnCertifier:
             i = np.flatnonzero(in_domain)
             xs, _ = affine_variables(zlo[i], zhi[i], self.x_e, self.V,
                                      np.zeros((len(i), 0)), np.zeros((len(i), 0)))
-            u = self.safety.law(xs, DUAL_OPS)
-            good = np.ones(len(i), bool)
-            for k, uk in enumerate(u):
-                good &= (uk.lo >= self.u_lo[k]) & (uk.hi <= self.u_hi[k])
-            ok[i] = good
+            ok[i] = self._in_u(self.safety.law(xs, DUAL_OPS), len(i))
         return ok
+
+    def _in_u(self, u, n_box: int) -> np.ndarray:
+        """Per box (``n_box`` of them), whether every input's range
+        (:class:`~safemm.interval.Dual` values ``u``) lies inside ``U``."""
+        good = np.ones(n_box, bool)
+        for k, uk in enumerate(u):
+            good &= (uk.lo >= self.u_lo[k]) & (uk.hi <= self.u_hi[k])
+        return good
 
     def _linearised(self, bound, zlo, zhi):
         """What every mean-value form over boxes ``[zlo, zhi]`` (coordinates ``z``)
@@ -351,9 +404,14 @@ class ReturnCertifier:
         xlo, xhi = self._x_box(zlo, zhi)
         gi = list(self.system.gp_inputs)
         wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(xlo[:, gi], xhi[:, gi]))
-        valid = self._valid(zlo, zhi, xlo, xhi)
-        (jzl, jzh), (jwl, jwh) = self._jac_z(np.where(valid[:, None], zlo, 0.0),
-                                             np.where(valid[:, None], zhi, 0.0), wlo, whi)
+        jac = self._jac_z_open(zlo, zhi, wlo, whi)
+        if jac is not None:
+            valid = np.ones(len(zlo), bool)
+            (jzl, jzh), (jwl, jwh) = jac
+        else:
+            valid = self._valid(zlo, zhi, xlo, xhi)
+            (jzl, jzh), (jwl, jwh) = self._jac_z(np.where(valid[:, None], zlo, 0.0),
+                                                 np.where(valid[:, None], zhi, 0.0), wlo, whi)
         fr_lo, fr_hi = self._last_range
         jgc = np.einsum("ij,njk->nik", self.T, 0.5 * (jzl + jzh))
         jgr = np.einsum("ij,njk->nik", self.Ta, 0.5 * (jzh - jzl))
@@ -398,15 +456,22 @@ class ReturnCertifier:
 
     def _sampling_gain(self, xlo, xhi, wlo, whi):
         """``dt |df/du| |dpi/dx|`` over boxes, shape ``(N, n, n)``: the sample-and-hold
-        error of the law is at most this times ``|x'|`` (``dt = sample_dt``)."""
+        error of the law is at most this times ``|x'|`` (``dt = sample_dt``). A law with
+        ``input_bounds(xlo, xhi) -> (u_lo, u_hi, |du/dx|)`` gives its range and slope over
+        the boxes itself; otherwise they come from interval arithmetic."""
         dt = float(getattr(self.safety, "sample_dt", 0.0))
         n, m = xlo.shape[1], self.system.m
         if dt <= 0:
             return np.zeros((len(xlo), n, n))
-        u = self.safety.law(variables(xlo, xhi), DUAL_OPS)
-        jua = np.stack([np.maximum(np.abs(ui.glo), np.abs(ui.ghi)) for ui in u], axis=1)
-        ulo = np.stack([ui.lo for ui in u], 1)
-        uhi = np.stack([ui.hi for ui in u], 1)
+        bounds = getattr(self.safety, "input_bounds", None)
+        if bounds is not None:
+            # the law's own range and slope bound over the boxes (AutoLaw: exact)
+            ulo, uhi, jua = bounds(xlo, xhi)
+        else:
+            u = self.safety.law(variables(xlo, xhi), DUAL_OPS)
+            jua = np.stack([np.maximum(np.abs(ui.glo), np.abs(ui.ghi)) for ui in u], axis=1)
+            ulo = np.stack([ui.lo for ui in u], 1)
+            uhi = np.stack([ui.hi for ui in u], 1)
         var = variables(np.concatenate([xlo, ulo, wlo], 1), np.concatenate([xhi, uhi, whi], 1))
         f = self.system.field(var[:n], var[n:n + m], var[n + m:], DUAL_OPS)
         dfa = np.stack([np.maximum(np.abs(fi.glo[:, n:n + m]), np.abs(fi.ghi[:, n:n + m]))
@@ -489,23 +554,80 @@ class ReturnCertifier:
         if r0 is not None:
             for s in INVARIANT_SCALES:
                 zhi = s * r0
-                xlo, xhi = self._x_box(-zhi[None], zhi[None])
-                xlo, xhi = xlo[0], xhi[0]
-                if not (np.all((xlo >= self.safe.lo) & (xhi <= self.safe.hi))
-                        and not intersects_any(xlo[None], xhi[None], self.unsafe)[0]):
-                    continue
-                if self._holds(bound, zhi):
-                    out = (zhi, xlo, xhi)
+                cand = self._fits(zhi)
+                if cand is not None and self._holds(bound, zhi):
+                    out = cand
                     break
+        if out is not None:
+            out = self._seeded_invariant(bound, out)
+            self._last_seeded = out[0]
         # the bound objects are kept with their result so that an id is never reused
         self._inv = [*self._inv[-7:], (bound, out)]
         return out
 
-    def _smallest_invariant(self, bound) -> np.ndarray | None:
-        """The fixed point of :meth:`invariant_box`, or None when the iteration diverges
-        (``M`` not Hurwitz, the box leaving the law's domain, or no convergence)."""
+    def _fits(self, r):
+        """``(r, x_lo, x_hi)`` when the box ``[-r, r]`` (coordinates ``z``) lies in the safe
+        box and avoids the unsafe boxes, else None."""
+        xlo, xhi = self._x_box(-r[None], r[None])
+        xlo, xhi = xlo[0], xhi[0]
+        if not (np.all((xlo >= self.safe.lo) & (xhi <= self.safe.hi))
+                and not intersects_any(xlo[None], xhi[None], self.unsafe)[0]):
+            return None
+        return r, xlo, xhi
+
+    def _seeded_invariant(self, bound, best):
+        """A larger target than ``best`` (``(r, x_lo, x_hi)``, certified), when one holds.
+
+        A state the band does not reach (the boat's ``y``: the current pushes along ``x``
+        only) keeps the smallest box tiny along it, and every return must then converge to
+        it. For each state ``j`` and ``k`` in :data:`SEED_SHARES` (largest first), the
+        fixed point of :meth:`invariant_box`'s iteration is taken with a fictitious extra
+        disturbance ``c |T| e_j`` on the face condition (``c`` from the linear estimate so
+        that the box reaches ``k`` times ``j``'s ``state_scale``): a box wide along ``j``
+        and only as wide elsewhere as the band over it needs, with a strict margin on every
+        face. Each box kept passes :meth:`_holds` and :meth:`_fits`; the one of the largest
+        ``sum_j log(half-width_j / state_scale_j)`` is returned. The last bound's box is
+        tried first: when it holds under this bound too it is returned without a search."""
         n = self.system.n
-        r = np.full(n, 1e-6)
+        sc = np.asarray(getattr(self.safety, "state_scale", np.ones(n)), float)
+
+        def size(c):
+            return float(np.sum(np.log(np.maximum(0.5 * (c[2] - c[1]), 1e-300) / sc)))
+
+        out, top = best, size(best)
+        last = self._last_seeded
+        if last is not None:
+            # the last bound's seeded box, when it still holds under this one (the GP
+            # changes a little per step): no search
+            cand = self._fits(last)
+            if cand is not None and size(cand) > top and self._holds(bound, last):
+                return cand
+        cond = self._box_condition(bound, best[0])
+        if cond is None:
+            return best
+        for j in range(n):
+            try:
+                v = -np.linalg.solve(cond[0], self.Ta[:, j])
+            except np.linalg.LinAlgError:
+                continue
+            ext = (self.Va @ v)[j]
+            if not (np.isfinite(ext) and ext > 0):
+                continue
+            for k in SEED_SHARES:
+                if 0.5 * (best[2][j] - best[1][j]) >= k * sc[j]:
+                    break
+                r = self._fixed_point(bound, best[0], self.Ta[:, j] * (k * sc[j] / ext))
+                cand = None if r is None else self._fits(r)
+                if cand is not None and self._holds(bound, r):
+                    if size(cand) > top:
+                        out, top = cand, size(cand)
+                    break
+        return out
+
+    def _fixed_point(self, bound, r, extra=None) -> np.ndarray | None:
+        """:meth:`_smallest_invariant`'s iteration from ``r`` (``r`` only grows), with
+        ``extra`` (``(n,)``, ``>= 0``) added to the face condition's disturbance."""
+        extra = 0.0 if extra is None else extra
         for _ in range(80):
             cond = self._box_condition(bound, r)
             if cond is None:
@@ -513,16 +635,24 @@ class ReturnCertifier:
             m, d = cond
             if np.max(np.linalg.eigvals(m).real) >= 0:
                 return None
-            if _box_inward(m, d, r):
+            if _box_inward(m, d + extra, r):
                 return r
             try:
-                r_new = -np.linalg.solve(m, d + INVARIANT_SLACK * np.max(d) + 1e-12)
+                r_new = -np.linalg.solve(m, d + extra + INVARIANT_SLACK * np.max(d) + 1e-12)
             except np.linalg.LinAlgError:
                 return None
             if np.any(r_new <= 0) or not np.all(np.isfinite(r_new)):
                 return None
+            if np.all(r_new <= r):
+                # settled without a strict margin: more rounds change nothing
+                return None
             r = np.maximum(r_new, r)
         return None
+
+    def _smallest_invariant(self, bound) -> np.ndarray | None:
+        """The fixed point of :meth:`invariant_box`, or None when the iteration diverges
+        (``M`` not Hurwitz, the box leaving the law's domain, or no convergence)."""
+        return self._fixed_point(bound, np.full(self.system.n, 1e-6))
 
     def _inward(self, bound, r, splits: int = FACE_SPLITS) -> bool:
         """Nagumo's condition on the box ``[-r, r]`` (coordinates ``z``): on every face the
@@ -573,11 +703,99 @@ class ReturnCertifier:
         pad = PAD * (1.0 + np.abs(gc) + spread)
         return gc - spread - pad, gc + spread + pad, valid
 
+    STALL_WINDOW = 20
+    """Sub-steps of ``tau`` (as time) over which a return tube's approach to the
+    invariant box is measured to refuse, early, one that would not arrive within
+    ``t_max``."""
+
+    STALL_MARGIN = 2.0
+    """A tube is refused as stalled only when it would not arrive even at this many times
+    its measured rate of approach (the approach is measured on nodes up to
+    ``TAU_GROWTH tau`` apart)."""
+
+    TAU_GROWTH = 2.0
+    """Longest sub-step of a terminal return tube, in ``tau``s (:meth:`_certify_law`)."""
+
+    @staticmethod
+    def _excess(zlo, zhi, r_inv) -> np.ndarray:
+        """How far each box ``[zlo, zhi]`` pokes out of ``[-r_inv, r_inv]``, relative to
+        ``r_inv``, its worst face (0 inside)."""
+        out = np.maximum(zhi - r_inv, 0.0) + np.maximum(-r_inv - zlo, 0.0)
+        return np.max(out / np.maximum(r_inv, 1e-12), axis=1)
+
+    def _substep(self, bound, zl, zh, tau, short=None):
+        """One sub-step of the face-wise tube from the boxes ``[zl, zh]`` (coordinates
+        ``z``), of ``tau`` (a number, or one per box, shape ``(N, 1)``): verified slopes
+        ``(fa, fb)`` with their enclosure. Returns ``(ok, fa, fb, x_lo, x_hi, valid)``,
+        ``ok`` where slopes were verified, ``x_lo, x_hi`` the enclosure's ``x`` hull. The
+        slopes are grown for 10 rounds at most, 3 for the boxes in ``short``; each box's
+        result depends on that box alone."""
+        short = np.zeros(len(zl), bool) if short is None else np.asarray(short, bool)
+        zero = np.zeros_like(zl)
+        a0, b0, *_ = self._slopes(bound, zl, zh, zero, zero, 0.0)
+        # widened by half the rate at which the box grows (none when it shrinks: faces
+        # moving towards each other need no margin beyond the 10 %)
+        spread = np.maximum(b0 - a0, 0.0)
+        a = a0 - 0.5 * spread - 0.1 * np.abs(a0) - 1e-6
+        b = b0 + 0.5 * spread + 0.1 * np.abs(b0) + 1e-6
+        # first guess: the slopes on the start box, widened; verified and grown below
+        ok = np.zeros(len(zl), bool)
+        fa, fb = a.copy(), b.copy()
+        f_xlo, f_xhi = self._x_box(zl, zh)
+        f_valid = np.ones(len(zl), bool)
+
+        def take(rows, src, a_, b_, xlo_, xhi_, valid_):
+            """Verified slopes for ``rows``, with their enclosure (from ``src``)."""
+            fa[rows], fb[rows] = a_[src], b_[src]
+            f_xlo[rows], f_xhi[rows] = xlo_[src], xhi_[src]
+            f_valid[rows] = valid_[src]
+
+        for it in range(10):
+            gl, gu, _, _, xlo, xhi, valid = self._slopes(bound, zl, zh, a, b, tau)
+            # a box of ``short`` is out after its third round, whatever the others need
+            good = (~ok & ~(short & (it > 2)) & np.all(gl >= a, axis=1)
+                    & np.all(gu <= b, axis=1))
+            if good.any():
+                take(good, good, a, b, xlo, xhi, valid)
+                ok |= good
+            if np.all(ok | (short & (it >= 2))):
+                break
+            grow_a = gl < a
+            grow_b = gu > b
+            a = np.where(grow_a, gl - 0.2 * np.abs(gl - a) - 1e-9, a)
+            b = np.where(grow_b, gu + 0.2 * np.abs(gu - b) + 1e-9, b)
+        # one contraction: the verified bounds as the next slopes, verified again
+        gl, gu, *_ = self._slopes(bound, zl, zh, fa, fb, tau)
+        gl2, gu2, _, _, xlo2, xhi2, valid2 = self._slopes(bound, zl, zh, gl, gu, tau)
+        tight = ok & np.all(gl2 >= gl, axis=1) & np.all(gu2 <= gu, axis=1)
+        take(tight, tight, gl, gu, xlo2, xhi2, valid2)
+        # Faces that move towards each other (a contracting box) overshoot: the bound
+        # over the band a face sweeps falls as the slope grows, so the bounds gl of
+        # valid slopes verify slopes beyond the best valid ones and gl2 = bound(gl)
+        # falls back below them. gl2 is then tried as a whole, verified again.
+        rest = np.flatnonzero(ok & ~tight)
+        if len(rest):
+            gl3, gu3, _, _, xlo3, xhi3, valid3 = self._slopes(
+                bound, zl[rest], zh[rest], gl2[rest], gu2[rest],
+                tau[rest] if np.ndim(tau) else tau)
+            good = (np.all(gl3 >= gl2[rest], axis=1) & np.all(gu3 <= gu2[rest], axis=1)
+                    & np.all(gl2[rest] >= fa[rest], axis=1)
+                    & np.all(gu2[rest] <= fb[rest], axis=1))
+            take(rest[good], good, gl2[rest], gu2[rest], xlo3, xhi3, valid3)
+        return ok, fa, fb, f_xlo, f_xhi, f_valid
+
     def _certify_law(self, bound, lo, hi, *, tau=None, k_max=None,
-                     terminal=True) -> list[ReturnCertificate]:
+                     terminal=True, rank=None) -> list[ReturnCertificate]:
         """The feedback law's certificates (``terminal``: the tube must reach the invariant
         box and avoid the unsafe boxes), or, without ``terminal``, just its sound tube
-        over ``k_max`` sub-steps of ``tau``."""
+        over ``k_max`` sub-steps of ``tau``. ``rank`` (see :meth:`certify`): stop once
+        a box of the best rank still open is certified.
+
+        A terminal tube's sub-step adapts (:data:`TAU_GROWTH`): it doubles, up to
+        ``TAU_GROWTH`` times ``tau``, after a sub-step that every box passed, and a
+        sub-step that a box fails at more than ``tau`` is done again at half of it, so a
+        box is refused only at ``tau`` itself. Every sub-step's enclosure is verified for
+        the sub-step it covers, whatever its length: the tube is sound for any schedule."""
         n = self.system.n
         n_box = len(lo)
         inv = self.invariant_box(bound) if terminal else None
@@ -596,127 +814,119 @@ class ReturnCertifier:
         zc = c @ self.T.T
         zr = r @ self.Ta.T
         zlo, zhi = zc - zr, zc + zr
-        tau = self.tau if tau is None else float(tau)
-        k_max = int(np.ceil(self.t_max / tau)) if k_max is None else int(k_max)
-        nodes_lo, nodes_hi = [xlo0], [xhi0]
-        encs_lo, encs_hi = [], []
+        base = self.tau if tau is None else float(tau)
+        k_max = int(np.ceil(self.t_max / base)) if k_max is None else int(k_max)
+        t_end = k_max * base
+        top = base * (self.TAU_GROWTH if terminal else 1.0)
+        step = np.full(n_box, base)  # each box's next sub-step
+        now = np.zeros(n_box)
+        # each box's tube: node times, node boxes and the enclosures between them
+        times = [[0.0] for _ in range(n_box)]
+        nodes = [[(xlo0[i], xhi0[i])] for i in range(n_box)]
+        encs: list[list] = [[] for _ in range(n_box)]
         active = np.ones(n_box, bool)
         done = np.zeros(n_box, bool)
         reason = np.array([""] * n_box, dtype=object)
-        steps = np.zeros(n_box, int)
         # a box already inside the invariant box needs no tube
         if terminal:
             inside = np.all((zlo >= -r_inv) & (zhi <= r_inv), axis=1)
             done |= inside
             active &= ~inside
-        zero = np.zeros_like(zlo)
-        for k in range(k_max):
+            e0 = self._excess(zlo, zhi, r_inv)
+            excess = [[float(e0[i])] for i in range(n_box)]
+        while True:
+            active &= now < t_end - 1e-9 * base
             if not active.any():
                 break
             ia = np.flatnonzero(active)
             zl, zh = zlo[ia], zhi[ia]
-            a0, b0, *_ = self._slopes(bound, zl, zh, zero[ia], zero[ia], 0.0)
-            # widened by half the rate at which the box grows (none when it shrinks:
-            # faces moving towards each other need no margin beyond the 10 %)
-            spread = np.maximum(b0 - a0, 0.0)
-            a = a0 - 0.5 * spread - 0.1 * np.abs(a0) - 1e-6
-            b = b0 + 0.5 * spread + 0.1 * np.abs(b0) + 1e-6
-            # first guess: the slopes on the start box, widened; verified and grown below
-            ok = np.zeros(len(ia), bool)
-            fa, fb = a.copy(), b.copy()
-            f_elo, f_ehi = zl.copy(), zh.copy()
-            f_xlo, f_xhi = self._x_box(zl, zh)
-            f_valid = np.ones(len(ia), bool)
-
-            def take(rows, src, a_, b_, elo_, ehi_, xlo_, xhi_, valid_):
-                """Verified slopes for ``rows``, with their enclosure (from ``src``)."""
-                fa[rows], fb[rows] = a_[src], b_[src]
-                f_elo[rows], f_ehi[rows] = elo_[src], ehi_[src]
-                f_xlo[rows], f_xhi[rows] = xlo_[src], xhi_[src]
-                f_valid[rows] = valid_[src]
-
-            for _ in range(10):
-                gl, gu, elo, ehi, xlo, xhi, valid = self._slopes(bound, zl, zh, a, b, tau)
-                good = ~ok & np.all(gl >= a, axis=1) & np.all(gu <= b, axis=1)
-                if good.any():
-                    take(good, good, a, b, elo, ehi, xlo, xhi, valid)
-                    ok |= good
-                if ok.all():
-                    break
-                grow_a = gl < a
-                grow_b = gu > b
-                a = np.where(grow_a, gl - 0.2 * np.abs(gl - a) - 1e-9, a)
-                b = np.where(grow_b, gu + 0.2 * np.abs(gu - b) + 1e-9, b)
-            # one contraction: the verified bounds as the next slopes, verified again
-            gl, gu, elo, ehi, xlo, xhi, valid = self._slopes(bound, zl, zh, fa, fb, tau)
-            gl2, gu2, elo2, ehi2, xlo2, xhi2, valid2 = self._slopes(bound, zl, zh, gl, gu, tau)
-            tight = ok & np.all(gl2 >= gl, axis=1) & np.all(gu2 <= gu, axis=1)
-            take(tight, tight, gl, gu, elo2, ehi2, xlo2, xhi2, valid2)
-            # Faces that move towards each other (a contracting box) overshoot: the bound
-            # over the band a face sweeps falls as the slope grows, so the bounds gl of
-            # valid slopes verify slopes beyond the best valid ones and gl2 = bound(gl)
-            # falls back below them. gl2 is then tried as a whole, verified again.
-            rest = np.flatnonzero(ok & ~tight)
-            if len(rest):
-                gl3, gu3, elo3, ehi3, xlo3, xhi3, valid3 = self._slopes(
-                    bound, zl[rest], zh[rest], gl2[rest], gu2[rest], tau)
-                good = (np.all(gl3 >= gl2[rest], axis=1) & np.all(gu3 <= gu2[rest], axis=1)
-                        & np.all(gl2[rest] >= fa[rest], axis=1)
-                        & np.all(gu2[rest] <= fb[rest], axis=1))
-                take(rest[good], good, gl2[rest], gu2[rest], elo3, ehi3, xlo3, xhi3, valid3)
-            nlo = zl + tau * fa
-            nhi = zh + tau * fb
+            tau_k = np.minimum(step[ia], t_end - now[ia])
+            longer = tau_k > base * (1.0 + 1e-9)
+            ok, fa, fb, f_xlo, f_xhi, f_valid = self._substep(bound, zl, zh, tau_k[:, None],
+                                                              short=longer)
+            nlo = zl + tau_k[:, None] * fa
+            nhi = zh + tau_k[:, None] * fb
             bad_inv = np.any(nlo > nhi, axis=1)
             ex_lo, ex_hi = f_xlo + shift[ia], f_xhi + shift[ia]
             hit = intersects_any(ex_lo, ex_hi, self.unsafe) if terminal else np.zeros(len(ia), bool)
             fail = ~ok | ~f_valid | bad_inv | hit
-            for j in np.flatnonzero(fail):
+            # a box that fails a longer sub-step does it again at half of it: only a
+            # sub-step of tau itself refuses
+            again = longer & fail
+            step[ia[again]] = np.maximum(base, 0.5 * tau_k[again])
+            moved = ~again
+            t_next = now[ia] + tau_k
+            for j in np.flatnonzero(moved & fail):
                 reason[ia[j]] = (
                     "no enclosure verified for a return sub-step" if not ok[j] else
                     "the return leaves the law's domain (its model's domain, or an input "
                     "leaves U)" if not f_valid[j] else
                     "the return tube inverted" if bad_inv[j] else
-                    f"the return tube meets an unsafe box at t = {(k + 1) * tau:.2f} s"
+                    f"the return tube meets an unsafe box at t = {t_next[j]:.2f} s"
                 )
-            active[ia[fail]] = False
-            full_lo = np.full((n_box, n), np.nan)
-            full_hi = np.full((n_box, n), np.nan)
-            full_lo[ia], full_hi[ia] = f_xlo, f_xhi
-            encs_lo.append(full_lo)
-            encs_hi.append(full_hi)
-            zlo[ia], zhi[ia] = nlo, nhi
-            xn_lo, xn_hi = self._x_box(nlo, nhi)
-            node_lo = np.full((n_box, n), np.nan)
-            node_hi = np.full((n_box, n), np.nan)
-            node_lo[ia], node_hi[ia] = xn_lo, xn_hi
-            nodes_lo.append(node_lo)
-            nodes_hi.append(node_hi)
-            steps[ia[~fail]] = k + 1
-            if terminal:
-                arrived = ~fail & np.all((nlo >= -r_inv) & (nhi <= r_inv), axis=1)
-                done[ia[arrived]] = True
-                active[ia[arrived]] = False
+            active[ia[moved & fail]] = False
+            adv = moved & ~fail
+            ra = ia[adv]
+            step[ra] = np.minimum(top, 2.0 * tau_k[adv])
+            now[ra] = t_next[adv]
+            zlo[ra], zhi[ra] = nlo[adv], nhi[adv]
+            xn_lo, xn_hi = self._x_box(nlo[adv], nhi[adv])
+            enc_lo, enc_hi = ex_lo[adv], ex_hi[adv]  # the enclosures, shifted back
+            for j, i in enumerate(ra):
+                times[i].append(float(now[i]))
+                nodes[i].append((xn_lo[j], xn_hi[j]))
+                encs[i].append((enc_lo[j], enc_hi[j]))
+            if not terminal:
+                continue
+            arrived = np.all((nlo[adv] >= -r_inv) & (nhi[adv] <= r_inv), axis=1)
+            done[ra[arrived]] = True
+            active[ra[arrived]] = False
+            ex = self._excess(zlo[ra], zhi[ra], r_inv)
+            for j, i in enumerate(ra):
+                excess[i].append(float(ex[j]))
+                if active[i] and self._stalled(times[i], excess[i], t_end):
+                    reason[i] = (f"the return did not reach the invariant box: its tube "
+                                 f"stalls outside it (extrapolated, not within "
+                                 f"{self.t_max:g} s)")
+                    active[i] = False
+            if rank is not None and done.any():
+                open_ = done | active
+                if open_.any() and done[open_ & (rank == rank[open_].min())].any():
+                    reason[active] = NOT_NEEDED
+                    active[:] = False
         if not terminal:
-            done |= active
-            active[:] = False
-        for i in np.flatnonzero(active):
-            reason[i] = f"the return did not reach the invariant box within {self.t_max:g} s"
-        nl, nh = np.stack(nodes_lo, 1), np.stack(nodes_hi, 1)
-        el = np.stack(encs_lo, 1) if encs_lo else np.zeros((n_box, 0, n))
-        eh = np.stack(encs_hi, 1) if encs_hi else np.zeros((n_box, 0, n))
+            done |= ~np.array([bool(r) for r in reason])
         out = []
         for i in range(n_box):
             if not done[i]:
-                out.append(_failed(n, reason[i] or "not certified"))
+                out.append(_failed(n, reason[i] or f"the return did not reach the invariant "
+                                                    f"box within {self.t_max:g} s"))
                 continue
-            k = steps[i]
             sh = shift[i]
             final = Box(inv[1] + sh, inv[2] + sh) if terminal else None
+            e = np.zeros((0, n))
             out.append(ReturnCertificate(
-                True, "", tau * np.arange(k + 1), nl[i, : k + 1] + sh, nh[i, : k + 1] + sh,
-                el[i, :k] + sh, eh[i, :k] + sh, final,
+                True, "", np.array(times[i]),
+                np.array([b[0] for b in nodes[i]]) + sh, np.array([b[1] for b in nodes[i]]) + sh,
+                np.array([b[0] for b in encs[i]]) if encs[i] else e,
+                np.array([b[1] for b in encs[i]]) if encs[i] else e, final,
             ))
         return out
+
+    def _stalled(self, times, excess, t_end) -> bool:
+        """Whether a tube (its node ``times`` and their ``excess``) whose approach to the
+        invariant box, extrapolated linearly from its worst over the last
+        ``STALL_WINDOW`` sub-steps of ``tau`` (as time) at ``STALL_MARGIN`` times its
+        rate, would not arrive by ``t_end``:
+        refused now (refusing is sound; the approach of a contracting tube slows, it
+        does not speed up, unless the closed loop oscillates)."""
+        window = self.STALL_WINDOW * self.tau
+        now = times[-1]
+        if now < window - 1e-9 * self.tau or excess[-1] <= 0:
+            return False
+        first = int(np.searchsorted(times, now - window - 1e-9 * self.tau))
+        rate = (max(excess[first:]) - excess[-1]) / (now - times[first])
+        return self.STALL_MARGIN * rate * (t_end - now) < excess[-1]
 
     # -- brakes -------------------------------------------------------------------------
     def _certify_brake(self, bound, lo, hi) -> list[ReturnCertificate]:
@@ -731,6 +941,9 @@ class ReturnCertifier:
         if self.residual is not None:
             # the MuJoCo car's residual is relative to the speed (models/README.md)
             res = (float(self.residual[3]), float(max(self.residual[0], self.residual[1])))
+        # the residual may carry the speed across zero (|v_{k+1}| <= w |v_k| + r_v h |v_k|):
+        # the swept region reckons with a reversal whenever w_lo - r_v h < 0
+        rev = 0.0 if res is None else res[0] * brake.h
         v_max = np.maximum(np.abs(lo[:, 3]), np.abs(hi[:, 3]))
         w_lo, w_hi = (np.asarray(v, float)[:, 0] for v in bound.box_bounds(lo[:, gi], hi[:, gi]))
         out: list = [None] * n_box
@@ -750,7 +963,7 @@ class ReturnCertifier:
                     reg_lo[j], reg_hi[j] = lo[i], hi[i]
                     continue
                 per = brake.h * speeds * (1.0 + (0.0 if res is None else res[1]))
-                reg_lo[j], reg_hi[j] = self._swept(lo[i], hi[i], per, w_lo[i], np.sum(per))
+                reg_lo[j], reg_hi[j] = self._swept(lo[i], hi[i], per, w_lo[i] - rev, np.sum(per))
                 state[i] = (speeds, per, reg_lo[j], reg_hi[j])
                 keep.append(j)
             keep = np.array(keep, int)
@@ -762,7 +975,7 @@ class ReturnCertifier:
             for j, a, b in zip(keep, nlo, nhi):
                 i = todo[j]
                 if a >= w_lo[i] and b <= w_hi[i]:
-                    out[i] = self._brake_certificate(lo[i], hi[i], w_lo[i], *state[i])
+                    out[i] = self._brake_certificate(lo[i], hi[i], w_lo[i] - rev, *state[i])
                 else:
                     w_lo[i], w_hi[i] = min(w_lo[i], a), max(w_hi[i], b)
                     nxt.append(i)
@@ -825,8 +1038,19 @@ class ReturnCertifier:
         return c.lo[-1], c.hi[-1]
 
     # -- entry point --------------------------------------------------------------------
-    def certify(self, bound: DisturbanceBound, lo, hi) -> list[ReturnCertificate]:
-        """Certificates of the boxes ``[lo, hi]`` (shape ``(N, n)``)."""
+    @property
+    def ranks(self) -> bool:
+        """Whether :meth:`certify` takes ``rank`` (a feedback law's proofs)."""
+        return self.kind == "law"
+
+    def certify(self, bound: DisturbanceBound, lo, hi, *, rank=None) -> list[ReturnCertificate]:
+        """Certificates of the boxes ``[lo, hi]`` (shape ``(N, n)``).
+
+        ``rank`` (``(N,)`` integers, a feedback law only): the caller needs one certified
+        box of the best rank that can be certified. Proofs stop as soon as a box is
+        certified whose rank is the best among the boxes still open (certified or still
+        being proved); the boxes then unproved are returned uncertified with the reason
+        :data:`NOT_NEEDED` (not counted in :attr:`reasons`)."""
         lo = np.atleast_2d(np.asarray(lo, float))
         hi = np.atleast_2d(np.asarray(hi, float))
         n = self.system.n
@@ -838,11 +1062,29 @@ class ReturnCertifier:
         finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
         for i in np.flatnonzero(~finite):
             out[i] = _failed(n, "the box is unbounded")
+        if rank is not None:
+            rank = np.asarray(rank)
+            if rank.shape != (len(lo),) or not np.issubdtype(rank.dtype, np.integer):
+                raise ValueError(f"rank must be {len(lo)} integers, one per box, got shape "
+                                 f"{rank.shape} of {rank.dtype}")
+            if self.kind != "law":
+                raise TypeError("rank is for a feedback law's proofs; a brake's are not "
+                                "stepped")
         idx = np.flatnonzero(finite)
         if len(idx):
-            fn = self._certify_law if self.kind == "law" else self._certify_brake
-            for i, c in zip(idx, fn(bound, lo[idx], hi[idx])):
+            if self.kind == "law":
+                r = None if rank is None else rank[idx]
+                got = self._certify_law(bound, lo[idx], hi[idx], rank=r)
+            else:
+                got = self._certify_brake(bound, lo[idx], hi[idx])
+            for i, c in zip(idx, got):
                 out[i] = c
+        from safemm.reasons import kind
+
+        for c in out:  # the reasons counted by kind (safemm.reasons), for the run's summary
+            if not c.certified and c.reason != NOT_NEEDED:
+                k = kind(c.reason)
+                self.reasons[k] = self.reasons.get(k, 0) + 1
         return out
 
 

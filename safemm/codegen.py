@@ -655,7 +655,7 @@ def _pre(prm, A, seq, d, ub, aux):
             aux[k, lane] = A[seq[lane], d, k]
 
 
-_block = make_block(_emb, _pre, NAUX)
+_block = make_block(_emb, _pre, NAUX, tag="k" + KEY[:24])
 
 
 @njit(cache=True, error_model="numpy", parallel=True)

@@ -84,6 +84,13 @@ __all__ = [
     "LIBM_ULPS",
 ]
 
+FIELD_OPS = ("assign", "neg", "twice", "sq", "inv", "add", "sub", "mul", "div", "sin",
+             "cos", "tan", "tanh", "sqrt", "exp", "log", "atan", "fabs", "sign", "fmin",
+             "fmax", "lt", "le", "not", "if_else_zero")
+"""Operations :meth:`DeclaredSystem.field` evaluates (the arithmetic, and the functions
+of both :mod:`safemm.interval` ``ops`` namespaces): what a closed loop certified by
+:mod:`safemm.certify` may use in ``f``."""
+
 LIBM_ULPS = 4
 """Outward widening, in ulps per endpoint, after a library function (exp, log, sin, cos,
 tan, atan, pow, ...). numpy's float64 implementations of these are documented within
@@ -1021,7 +1028,7 @@ class DeclaredSystem(_Dims):
         out: list = [None] * self.n
         arith = {
             ca.OP_ASSIGN: lambda a: a, ca.OP_NEG: lambda a: -a, ca.OP_TWICE: lambda a: 2.0 * a,
-            ca.OP_SQ: lambda a: a * a, ca.OP_INV: lambda a: 1.0 / a,
+            ca.OP_SQ: getattr(ops, "sq", lambda a: a * a), ca.OP_INV: lambda a: 1.0 / a,
             ca.OP_ADD: lambda a, b: a + b, ca.OP_SUB: lambda a, b: a - b,
             ca.OP_MUL: lambda a, b: a * b, ca.OP_DIV: lambda a, b: a / b,
         }
@@ -1035,14 +1042,23 @@ class DeclaredSystem(_Dims):
             elif ins.op in arith:
                 reg[ins.out] = arith[ins.op](*(reg[i] for i in ins.args))
             else:
-                fn = getattr(ops, _OP_NAMES[ins.op][3:].lower(), None)
-                if fn is None or len(ins.args) != 1:
+                name = _OP_NAMES[ins.op][3:].lower()
+                fn = getattr(ops, "logic_not" if name == "not" else name, None)
+                if fn is None:
                     raise ValueError(
-                        f"{self.name}: field() has no {_OP_NAMES[ins.op][3:].lower()} in "
-                        f"{type(ops).__name__} (used by {ins.text!r})"
+                        f"{self.name}: f uses {name} ({ins.text!r}), which laws and closed "
+                        f"loops cannot evaluate; the operations they support: "
+                        f"{sorted(set(FIELD_OPS))}"
                     )
-                reg[ins.out] = fn(reg[ins.args[0]])
+                reg[ins.out] = fn(*(reg[i] for i in ins.args))
         return out
+
+    def field_unsupported(self) -> list[str]:
+        """The operations of ``f`` that :meth:`field` cannot evaluate (empty: a closed
+        loop of this system can be certified by :mod:`safemm.certify`)."""
+        names = {_OP_NAMES[ins.op][3:].lower() for ins in self._tape
+                 if ins.op not in (ca.OP_INPUT, ca.OP_CONST, ca.OP_OUTPUT)}
+        return sorted(names - set(FIELD_OPS))
 
     def unknown_from_derivative(self, x, u, xdot, min_gain: float = 1e-6):
         """Recover ``w`` from a measured state derivative: the least-squares solution of

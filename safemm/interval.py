@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Dual", "NUMPY_OPS", "DUAL_OPS", "affine_variables", "imul", "variables"]
+__all__ = ["Dual", "NUMPY_OPS", "DUAL_OPS", "OPS", "affine_variables", "imul", "variables"]
 
 
 def imul(alo, ahi, blo, bhi):
@@ -106,6 +106,9 @@ class Dual:
         if isinstance(o, Dual):
             return self * o.reciprocal()
         return self * (1.0 / float(o))
+
+    def __rtruediv__(self, o):
+        return self.reciprocal() * float(o)
 
     def reciprocal(self) -> Dual:
         """``1 / a`` for an interval that excludes 0 (a ``ValueError`` otherwise)."""
@@ -213,6 +216,145 @@ class _DualOps:
         dhi = np.where((a.lo <= 0) & (a.hi >= 0), 1.0, np.maximum(s_lo, s_hi))
         return a._chain(lo, hi, dlo, dhi, lambda v: _NumpyOps.ssat(v, lo_lim, hi_lim))
 
+    @staticmethod
+    def sq(a: Dual) -> Dual:
+        """``a^2`` (tighter than ``a * a``, which treats the factors as independent)."""
+        lo, hi = _abs_range(a.lo, a.hi)
+        return a._chain(lo * lo, hi * hi, 2.0 * a.lo, 2.0 * a.hi, np.square)
+
+    @staticmethod
+    def sqrt(a: Dual) -> Dual:
+        """``sqrt`` on intervals inside ``[0, inf)`` (a ``ValueError`` otherwise)."""
+        if np.any(a.lo < 0):
+            i = int(np.argmax(a.lo < 0))
+            raise ValueError(f"sqrt over [{a.lo[i]:g}, {a.hi[i]:g}] leaves [0, inf)")
+        lo, hi = np.sqrt(a.lo), np.sqrt(a.hi)
+        with np.errstate(divide="ignore"):
+            return a._chain(lo, hi, 0.5 / np.maximum(hi, 1e-300),
+                            np.where(lo > 0, 0.5 / np.maximum(lo, 1e-300), JUMP), np.sqrt)
+
+    @staticmethod
+    def exp(a: Dual) -> Dual:
+        lo, hi = np.exp(a.lo), np.exp(a.hi)
+        return a._chain(lo, hi, lo, hi, np.exp)
+
+    @staticmethod
+    def log(a: Dual) -> Dual:
+        """``log`` on intervals inside ``(0, inf)`` (a ``ValueError`` otherwise)."""
+        if np.any(a.lo <= 0):
+            i = int(np.argmax(a.lo <= 0))
+            raise ValueError(f"log over [{a.lo[i]:g}, {a.hi[i]:g}] leaves (0, inf)")
+        return a._chain(np.log(a.lo), np.log(a.hi), 1.0 / a.hi, 1.0 / a.lo, np.log)
+
+    @staticmethod
+    def atan(a: Dual) -> Dual:
+        smin, smax = _abs_range(a.lo, a.hi)
+        return a._chain(np.arctan(a.lo), np.arctan(a.hi), 1.0 / (1.0 + smax * smax),
+                        1.0 / (1.0 + smin * smin), np.arctan)
+
+    @staticmethod
+    def fabs(a: Dual) -> Dual:
+        """``|a|``: Lipschitz, its Clarke derivative hull ``[-1, 1]`` where ``a`` may be 0."""
+        lo, hi = _abs_range(a.lo, a.hi)
+        dlo = np.where(a.lo >= 0, 1.0, -1.0)
+        dhi = np.where(a.hi <= 0, -1.0, 1.0)
+        return a._chain(lo, hi, dlo, dhi, np.abs)
+
+    @staticmethod
+    def sign(a: Dual) -> Dual:
+        return _step(a, np.sign(a.lo), np.sign(a.hi), (a.lo > 0) | (a.hi < 0))
+
+    @staticmethod
+    def fmin(a, b) -> Dual:
+        """``min(a, b)``: Lipschitz; the hull of both gradients where either may be the
+        smaller (Clarke)."""
+        like = a if isinstance(a, Dual) else b
+        a, b = _as_dual(a, like), _as_dual(b, like)
+        # strictly apart: at a tie the Clarke gradient holds both (Lebourg's theorem)
+        first = (a.hi < b.lo)[:, None]
+        second = (b.hi < a.lo)[:, None]
+        glo = np.where(first, a.glo, np.where(second, b.glo, np.minimum(a.glo, b.glo)))
+        ghi = np.where(first, a.ghi, np.where(second, b.ghi, np.maximum(a.ghi, b.ghi)))
+        lo, hi = np.minimum(a.lo, b.lo), np.minimum(a.hi, b.hi)
+        c = None if a.c is None or b.c is None else np.minimum(a.c, b.c)
+        return a._new(lo, hi, glo, ghi, c, b)
+
+    @staticmethod
+    def fmax(a, b) -> Dual:
+        like = a if isinstance(a, Dual) else b
+        a, b = _as_dual(a, like), _as_dual(b, like)
+        return -_DualOps.fmin(-a, -b)
+
+    @staticmethod
+    def lt(a, b) -> Dual:
+        """``1.0`` where ``a < b``, else ``0.0`` (a comparison: piecewise constant)."""
+        like = a if isinstance(a, Dual) else b
+        a, b = _as_dual(a, like), _as_dual(b, like)
+        yes, no = a.hi < b.lo, a.lo >= b.hi
+        return _step(a, np.where(yes, 1.0, 0.0), np.where(no, 0.0, 1.0), yes | no)
+
+    @staticmethod
+    def le(a, b) -> Dual:
+        like = a if isinstance(a, Dual) else b
+        a, b = _as_dual(a, like), _as_dual(b, like)
+        yes, no = a.hi <= b.lo, a.lo > b.hi
+        return _step(a, np.where(yes, 1.0, 0.0), np.where(no, 0.0, 1.0), yes | no)
+
+    @staticmethod
+    def if_else(c, a, b) -> Dual:
+        """``a`` where the condition ``c`` (a comparison's 0 or 1) holds, else ``b``."""
+        like = next(v for v in (c, a, b) if isinstance(v, Dual))
+        return _dual_select(_as_dual(c, like), _as_dual(a, like), _as_dual(b, like))
+
+    @staticmethod
+    def logic_not(c) -> Dual:
+        """``1 - c`` of a condition (casadi's ``not``)."""
+        return 1.0 - c
+
+    @staticmethod
+    def if_else_zero(c, a) -> Dual:
+        """casadi's ``if_else_zero``: ``a`` where ``c`` holds, else 0."""
+        return _DualOps.if_else(c, a, 0.0)
+
+
+JUMP = 1e300
+"""Derivative bound given where a discontinuous operation (``sign``, a comparison,
+``if_else`` with an undecided condition) may jump inside a box: effectively unbounded, so
+every mean-value form over that box is vacuous and the natural range stands (sound)."""
+
+
+def _const_like(a: Dual, v) -> Dual:
+    """The number ``v`` as a :class:`Dual` shaped like ``a`` (zero gradient)."""
+    v = np.broadcast_to(np.asarray(v, float), a.lo.shape).copy()
+    z = np.zeros_like(a.glo)
+    return Dual(v, v, z, z, None if a.c is None else v, a.r)
+
+
+def _as_dual(a, like: Dual) -> Dual:
+    return a if isinstance(a, Dual) else _const_like(like, a)
+
+
+def _step(a: Dual, lo, hi, decided) -> Dual:
+    """A piecewise-constant result ``[lo, hi]``: zero derivative where ``decided``, else
+    :data:`JUMP`."""
+    g = np.where(decided[:, None], 0.0, JUMP) * np.ones_like(a.glo)
+    return Dual(np.asarray(lo, float), np.asarray(hi, float), -g, g)
+
+
+def _dual_select(c: Dual, a: Dual, b: Dual) -> Dual:
+    """``a`` where the condition ``c`` (values in {0, 1}) is 1, ``b`` where it is 0; where
+    undecided the hull of both with a :data:`JUMP` derivative."""
+    one = c.lo >= 1.0
+    zero = c.hi <= 0.0
+    lo = np.where(one, a.lo, np.where(zero, b.lo, np.minimum(a.lo, b.lo)))
+    hi = np.where(one, a.hi, np.where(zero, b.hi, np.maximum(a.hi, b.hi)))
+    jump = np.where(one | zero, 0.0, JUMP)[:, None]
+    glo = np.where(one[:, None], a.glo, np.where(zero[:, None], b.glo,
+                                                   np.minimum(a.glo, b.glo) - jump))
+    ghi = np.where(one[:, None], a.ghi, np.where(zero[:, None], b.ghi,
+                                                   np.maximum(a.ghi, b.ghi) + jump))
+    return Dual(lo, hi, glo, ghi)
+
 
 def _soft_clip(v, lim, knee):
     """Identity on ``[-knee, knee]``, then ``knee + (lim - knee) tanh((|v| - knee) / (lim -
@@ -242,6 +384,36 @@ class _NumpyOps:
     tan = staticmethod(np.tan)
     tanh = staticmethod(np.tanh)
 
+    sq = staticmethod(np.square)
+    sqrt = staticmethod(np.sqrt)
+    exp = staticmethod(np.exp)
+    log = staticmethod(np.log)
+    atan = staticmethod(np.arctan)
+    fabs = staticmethod(np.abs)
+    sign = staticmethod(np.sign)
+    fmin = staticmethod(np.minimum)
+    fmax = staticmethod(np.maximum)
+
+    @staticmethod
+    def lt(a, b):
+        return np.less(a, b).astype(float)
+
+    @staticmethod
+    def le(a, b):
+        return np.less_equal(a, b).astype(float)
+
+    @staticmethod
+    def if_else(c, a, b):
+        return np.where(np.asarray(c) != 0, a, b)
+
+    @staticmethod
+    def logic_not(c):
+        return (np.asarray(c) == 0).astype(float)
+
+    @staticmethod
+    def if_else_zero(c, a):
+        return np.where(np.asarray(c) != 0, a, 0.0)
+
     @staticmethod
     def ssat(a, lo_lim: float, hi_lim: float):
         """Smooth saturation: ``hi_lim tanh(a / hi_lim)`` for ``a >= 0``, else
@@ -249,6 +421,10 @@ class _NumpyOps:
         a = np.asarray(a, float)
         return np.where(a >= 0, hi_lim * np.tanh(a / hi_lim), -lo_lim * np.tanh(a / -lo_lim))
 
+
+OPS = ("soft_clip", "ssat", "sin", "cos", "tan", "tanh", "sq", "sqrt", "exp", "log", "atan",
+       "fabs", "sign", "fmin", "fmax", "lt", "le", "logic_not", "if_else", "if_else_zero")
+"""The functions both ``ops`` namespaces provide (laws call them as ``ops.<name>``)."""
 
 NUMPY_OPS = _NumpyOps()
 """Elementary functions for point evaluation."""

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safemm.box import Box
+from safemm.interrupts import StepBoundary
 from safemm.planner import CostSpec, Planner, PlanResult, SearchConfig
 from safemm.reach import Tube, intersects_any
 from safemm.records import GPSnapshot, RunInfo, StepRecord
@@ -32,9 +33,6 @@ __all__ = ["SAFETY", "Decision", "SafeController", "Episode", "build_episode", "
 
 SAFETY = None
 """Marker of a safety action ``pi_safe`` inside a saved plan."""
-ODE_POLICY_DT = 0.001
-"""Period (s) at which the ODE quadrotor plant samples the safety feedback law (the
-MuJoCo plants sample it every physics step); its certificate accounts for it."""
 
 
 @dataclass(frozen=True)
@@ -59,6 +57,10 @@ class Decision:
     safety_offset: float | None = None
     """When this step applies ``pi_safe`` from a certified plan: the time since the plan's
     end at which the step ends (s), where the certificate's box predicts the state."""
+    law: Callable | None = None
+    """The safety law the plan's :data:`SAFETY` entries stand for this step."""
+    voided: str | None = None
+    """Why no certificate is in force, when :meth:`SafeController.void` dropped it."""
 
 
 class SafeController:
@@ -84,6 +86,24 @@ class SafeController:
         # the certificate of the plan in force, and the safety steps run after its end
         self.certificate = start_certificate
         self._since_end = 0
+        # the law of a certificate dropped by void() (held until a new one is in force),
+        # and why it was dropped
+        self._held_law = None
+        self.voided: str | None = None
+
+    def void(self, why: str) -> None:
+        """Drop every guarantee computed under the band in force: the certificate of the
+        plan in force and a goal plan being executed whole (an observation outside the
+        band falsified their assumption). The safety law of the dropped certificate (a
+        station's hover law) keeps being applied, now uncertified, and the saved plan is
+        replaced by safety actions, until a plan certified under the new band is found."""
+        if self.certificate is not None:
+            self._held_law = getattr(self.certificate, "controller", None) or self._held_law
+        self.certificate = None
+        self.committed = False
+        self.plan = [SAFETY] * self.planner.horizon
+        self._since_end = 0
+        self.voided = why
 
     def step(self, x, bound, sd_fn=None) -> Decision:
         """One pass of lines 3-11 of Algorithm 1 from the measured state ``x``."""
@@ -111,19 +131,27 @@ class SafeController:
             if res.feasible:
                 self.plan, self.committed, mode, result = list(res.inputs), True, "goal", res
                 self.certificate, self._since_end = None, 0
+                self._held_law, self.voided = None, None
                 events.append(f"goal plan certified (cost {res.cost:.3g}); executing it whole")
             else:
-                res = self.planner.solve(  # line 7
-                    x, bound, "explore", sd_fn=sd_fn, warm=warm,
-                    seeds=[self._shifted("explore", None)],
-                )
+                res = self._station_step(x, bound)
+                if res is None:
+                    res = self.planner.solve(  # line 7
+                        x, bound, "explore", sd_fn=sd_fn, warm=warm,
+                        seeds=[self._shifted("explore", None)],
+                    )
+                    self._best["explore"] = res.inputs
+                else:
+                    events.append(f"station step to {res.certificate.controller.station_text}")
                 tried.append(res)
-                self._best["explore"] = res.inputs
                 if res.feasible:
-                    self.plan, mode, result = list(res.inputs), "explore", res  # line 9
+                    # line 9 (a station step's plan has no actions: its law from now on)
+                    self.plan = list(res.inputs) or [SAFETY] * self.planner.horizon
+                    mode, result = "explore", res
                     self.certificate = (res.certificate if res.certificate is not None
                                         else self.terminal_certificate)
                     self._since_end = 0
+                    self._held_law, self.voided = None, None
                 else:
                     self.plan = self.plan[1:] + [SAFETY]  # line 11
                     mode = "fallback"
@@ -135,15 +163,38 @@ class SafeController:
             events.append(f"mode {self.last_mode} -> {mode}")
         self.last_mode = mode
         first = self.plan[0]
-        action = self.safety if first is SAFETY else np.asarray(first, float)
+        # the law the certificate in force holds for (a station's hover law), else that of
+        # a certificate void() dropped, else pi_safe
+        law = getattr(self.certificate, "controller", None) or self._held_law or self.safety
+        action = law if first is SAFETY else np.asarray(first, float)
         offset = None
         if first is SAFETY:
             self._since_end += 1
             offset = self._since_end * self.planner.h
-        if first is SAFETY and getattr(self.safety, "hold", "step") == "step":
-            action = self.safety(x)
+        if first is SAFETY and getattr(law, "hold", "step") == "step":
+            action = law(x)
         return Decision(mode, action, list(self.plan), result, tuple(tried),
-                        time.perf_counter() - t0, tuple(events), self.certificate, offset)
+                        time.perf_counter() - t0, tuple(events), self.certificate, offset,
+                        law=law, voided=self.voided if self.certificate is None else None)
+
+    def _station_step(self, x, bound) -> PlanResult | None:
+        """With moving stations (:meth:`safemm.hover.StationCertifier.advance`): the
+        explore step of a plan of no actions, whose certified return set (the invariant set
+        of a station nearer the goal) holds ``x``; None when no such station is certified."""
+        advance = getattr(self.planner.certifier, "advance", None)
+        if advance is None:
+            return None
+        t0 = time.perf_counter()
+        law = getattr(self.certificate, "controller", None)
+        here = getattr(law, "station", None)
+        if here is None:
+            here = (float(x[0]), float(x[2]))
+        cert, _ = advance(bound, x, here, self.planner.goal, held=self.certificate is not None)
+        if cert is None:
+            return None
+        m = self.planner.input_box.lo.shape[0]
+        return PlanResult("explore", np.zeros((0, m)), None, True, "station step", 0, 0.0, 0.0,
+                          time.perf_counter() - t0, 0, certificate=cert)
 
     def _shifted(self, mode: str, default):
         """The last best sequence of ``mode``'s problem shifted by one step."""
@@ -210,9 +261,10 @@ def make_truth(name: str, seed: int | None = None):
 def make_scenario_plant(scn, system):
     """The plant of a scenario (its kind, truth, scene and physics step)."""
     from safemm.plants import make_plant
+    from safemm.plants.ode import ODE_POLICY_DT
 
     if scn.truth == "data":
-        from safemm.campaign.truthdata import plant_with_truth, truth_from_data
+        from safemm.plants.truthdata import plant_with_truth, truth_from_data
 
         truth = truth_from_data(scn.truth_data, q=len(system.gp_inputs), p=system.p)
         return plant_with_truth(scn, system, truth)
@@ -248,6 +300,7 @@ def build_episode(scn, *, plant=None) -> Episode:
         domain_hi=g.domain_hi,
         cells=g.cells,
         mode=g.bound,
+        novelty=g.novelty,
     )
     z0 = np.array(scn.initial_observations, dtype=float)
     gp.fit(z0, np.array([plant.observe_at(z) for z in z0]))
@@ -312,9 +365,16 @@ def build_episode(scn, *, plant=None) -> Episode:
     if hasattr(safety, "closed_loop"):
         from safemm.certify import ReturnCertifier
 
-        predictor = ReturnCertifier(system, safety, scn.unsafe, scn.safe, tau=scn.h / 4,
-                                    t_max=scn.h, coordinates="identity",
-                                    residual=_residual(scn))
+        try:
+            predictor = ReturnCertifier(system, safety, scn.unsafe, scn.safe, tau=scn.h / 4,
+                                        t_max=scn.h, coordinates="identity",
+                                        residual=_residual(scn))
+        except ValueError:
+            # a law the certifier cannot treat (unstable linearisation, ...) still runs
+            # with certify = false, only without a predicted box on its own steps
+            if scn.safety.certify:
+                raise
+            predictor = None
     return Episode(scn, system, plant, gp, planner, controller, info, domain,
                    _table_cells(domain, g.cells), certifier, predictor)
 
@@ -333,11 +393,22 @@ def _certification(scn, system, safety, gp, domain, planner):
     cfg = scn.safety
     if not cfg.certify:
         return None, None, None
-    certifier = ReturnCertifier(system, safety, scn.unsafe, scn.safe, residual=_residual(scn),
-                                tau=cfg.tau, t_max=cfg.t_max)
+    lo, hi = scn.safe.lo.copy(), scn.safe.hi.copy()
+    gi = list(system.gp_inputs)
+    lo[gi], hi[gi] = domain.lo, domain.hi
+    region = Box(lo, hi)
+    if _stations(scn, system):
+        from safemm.hover import StationCertifier
+
+        certifier = StationCertifier(system, scn.input_box, scn.unsafe, region,
+                                     design=safety.design, residual=_residual(scn))
+    else:
+        certifier = ReturnCertifier(system, safety, scn.unsafe, scn.safe,
+                                    residual=_residual(scn), tau=cfg.tau, t_max=cfg.t_max)
     bound = _gp_bound(scn, gp, domain, _table_cells(domain, scn.gp.cells))
     x0 = np.asarray(scn.x0, float)
     start = certifier.certify(bound, x0[None], x0[None])[0]
+    certifier.start_reason = None if start.certified else start.reason
     terminal = None
     if scn.terminal is not None:
         terminal = certifier.certify(bound, scn.terminal.lo[None], scn.terminal.hi[None])[0]
@@ -352,11 +423,19 @@ def _certification(scn, system, safety, gp, domain, planner):
         planner.library = cfg.library
         # explore plans end where the learner's bound is meaningful: the GP's domain on
         # its inputs, the safe box on the other components
-        lo, hi = scn.safe.lo.copy(), scn.safe.hi.copy()
-        gi = list(system.gp_inputs)
-        lo[gi], hi[gi] = domain.lo, domain.hi
-        planner.region = Box(lo, hi)
+        planner.region = region
     return certifier, (start if start.certified else None), terminal
+
+
+def _stations(scn, system) -> bool:
+    """Whether the scenario's return sets are the quadrotor's moving stations
+    (``safety.returns``, :mod:`safemm.hover`)."""
+    cfg = scn.safety
+    builtin_quad = system.name == "quadrotor" and cfg.controller is None
+    if cfg.returns == "stations" and not builtin_quad:
+        raise ValueError("safety.returns = 'stations' needs the quadrotor's built-in "
+                         "controller (safemm.hover)")
+    return cfg.certify and builtin_quad and cfg.returns in ("auto", "stations")
 
 
 def _hover_target(scn, margin: float) -> np.ndarray:
@@ -381,11 +460,20 @@ def _hover_target(scn, margin: float) -> np.ndarray:
 
 
 def _make_safety(scn, system, gp, plant, own_plant=True):
-    """The scenario's safety controller, fixed for the whole run: a user's
+    """The scenario's safety controller, fixed for the whole run: one generated from the
+    declared model (``safety.controller = "auto"``, :func:`safemm.autolaw.tuned_auto_law`,
+    scored by :func:`_auto_score`), a user's
     (``safety.controller``, :func:`safemm.safety.user_safety`; an ODE plant built here
     samples a feedback law every ``sample_dt``), or the built-in one: the quadrotor's
     hover target (``safety.target``, else :func:`_hover_target`) and its wind
     feed-forward, the initial GP mean there."""
+    if scn.safety.controller == "auto":
+        from safemm.autolaw import tuned_auto_law
+        from safemm.safety import user_safety
+
+        dt = getattr(plant, "policy_dt", None) or getattr(plant, "dt", None) or 0.01
+        law, _ = tuned_auto_law(system, scn, gp, _auto_score(scn, system, gp), sample_dt=dt)
+        return user_safety(law, system, scn, gp)
     if scn.safety.controller is not None:
         from safemm.safety import user_safety
         from safemm.scenario import load_user_object
@@ -405,15 +493,47 @@ def _make_safety(scn, system, gp, plant, own_plant=True):
     if system.name != "quadrotor":
         return make_safety(system, scn.h, scn.input_box, scn.safe)
     s = scn.safety
+    dt = getattr(plant, "policy_dt", None) or getattr(plant, "dt", None)
+    if not dt:
+        from safemm.plants.ode import ODE_POLICY_DT
+
+        dt = ODE_POLICY_DT
+    if _stations(scn, system):
+        # the hover law at the start (returns are certified at moving stations; this is
+        # the law of the start station when its set is not certified)
+        from safemm.hover import HoverDesign, hover_law
+
+        x0 = np.asarray(scn.x0, float)
+        wind_ff = gp.predict(np.array([[x0[2]]]))[0][0]
+        design = HoverDesign(a_g=system.params.a_g, sample_dt=float(dt))
+        return hover_law((x0[0], x0[2]), wind_ff, design, scn.input_box)
     if s.target is not None:
         target = np.asarray(s.target, float)
     else:
         target = _hover_target(scn, s.margin)
     wind_ff = gp.predict(np.array([[target[1]]]))[0][0]
     # the period at which the plant samples the law: its feedback period or physics step
-    dt = getattr(plant, "policy_dt", None) or getattr(plant, "dt", None) or ODE_POLICY_DT
     return make_safety(system, scn.h, scn.input_box, scn.safe, wind_ff=wind_ff, target=target,
                        sample_dt=dt)
+
+
+def _auto_score(scn, system, gp):
+    """``certify(law, states)`` for :func:`safemm.autolaw.tuned_auto_law`: which states
+    the scenario's certifier proves a return from, under the first GP bound (all False
+    with ``certify = false``: the first design is taken)."""
+    from safemm.certify import ReturnCertifier
+
+    domain = Box(np.asarray(scn.gp.domain_lo, float), np.asarray(scn.gp.domain_hi, float))
+    bound = _gp_bound(scn, gp, domain, _table_cells(domain, scn.gp.cells))
+
+    def certify(law, states):
+        if not scn.safety.certify:
+            return np.zeros(len(states), bool)
+        cert = ReturnCertifier(system, law, scn.unsafe, scn.safe, residual=_residual(scn),
+                               tau=scn.safety.tau, t_max=scn.safety.t_max)
+        return np.array([c.certified for c in cert.certify(bound, states, states)])
+
+    return certify
 
 
 def _scene_path(plant) -> str | None:
@@ -513,7 +633,7 @@ def run_scenario(
     Returns
     -------
     dict
-        The run's summary (see the README's ``--summary-json``).
+        The run's summary (see ``--summary-json`` in ``docs/running.md``).
     """
     import numba
 
@@ -556,67 +676,106 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
     summary = _summary(ep, records, reached=False, interrupted=False)
     bar = _Progress(limit, progress)
     begun = []  # every logger that started to begin is ended, whatever happens
-    try:
-        for lg in loggers:
-            begun.append(lg)
-            lg.begin(ep.info, snap0)
-        reached = bool(ep.info.goal.contains(x))
-
-        def sd_fn(z):  # the GP's sigma at the box centres, eq. (22)
-            return gp.predict(z)[1]
-
-        k = 0
-        revision = gp.revision_
-        while not reached and k < limit:
-            t_step = time.perf_counter()
-            dec = ctl.step(x, bound, sd_fn)
-            rec = _execute(ep, k, x, dec, bound, t_step, offset)
-            if frames:
-                try:
-                    rec = dataclasses.replace(rec, frame=ep.plant.render())
-                except Exception as exc:  # no offscreen GL: keep running without frames
-                    frames = False
-                    warnings.warn(
-                        f"camera frames disabled: the plant could not render ({exc}); "
-                        "install EGL (apt-get install libegl1 libgl1 libegl-mesa0) or "
-                        "pass --no-frames",
-                        RuntimeWarning,
-                        stacklevel=2,
-                    )
-            # x_next is in this step's chart (that of its prediction); the next step's
-            # chart wraps it again
-            x = wrap_state(ep.system, rec.x_next)
-            offset = offset + (rec.x_next - x)
-            reached = bool(ep.info.goal.contains(rec.x_next) or ep.info.goal.contains(x))
-            # the GP on its plotting grid, only when somebody draws it
-            snap = _snapshot(ep, rec.tube_lo, rec.tube_hi, bound) if loggers else None
-            t_bound = time.perf_counter()
-            if gp.revision_ != revision:
-                # the GP changed in _execute; a skipped observation leaves the tables valid
-                bound = _bound_for(ep)
-                revision = gp.revision_
-            rec = dataclasses.replace(rec, bound_time_s=time.perf_counter() - t_bound)
-            records.append(_Tally.of(rec))
+    # Ctrl-C and SIGTERM raise at the gate's checks (between steps), never inside a
+    # logger, the plant or a native library that could swallow them; a signal during
+    # the loggers' closing is raised once they are closed
+    with StepBoundary() as gate:
+        try:
             for lg in loggers:
-                lg.log_step(rec, snap)
-            if on_step is not None:
-                on_step(rec)
-            bar.update(k, dec.mode, dec.solve_s)
-            k += 1
-        summary = _summary(ep, records, reached=reached, interrupted=False)
-    except BaseException as exc:
-        summary = _summary(ep, records, reached=False, interrupted=True)
-        summary["error"] = f"{type(exc).__name__}: {exc}"
-        raise
-    finally:
-        bar.close()
-        for lg in begun:
-            try:
-                lg.end(summary)
-            except Exception as exc:  # a failing logger must not hide the others
-                sys.stderr.write(f"logger {type(lg).__name__} failed to close: {exc}\n")
-        ep.plant.close()
+                begun.append(lg)
+                lg.begin(ep.info, snap0)
+            reached = bool(ep.info.goal.contains(x))
+
+            def sd_fn(z):  # the GP's sigma at the box centres, eq. (22)
+                return gp.predict(z)[1]
+
+            k = 0
+            revision = gp.revision_
+            start_event = _start_refusal(ep)
+            while not reached and k < limit:
+                gate.check()
+                t_step = time.perf_counter()
+                seen = dict(getattr(ep.certifier, "reasons", {}))
+                dec = ctl.step(x, bound, sd_fn)
+                gate.check()  # planned, not applied: nothing to undo
+                rec = _execute(ep, k, x, dec, bound, t_step, offset)
+                if k == 0 and start_event is not None:
+                    rec = dataclasses.replace(rec, events=(start_event, *rec.events))
+                if frames:
+                    try:
+                        rec = dataclasses.replace(rec, frame=ep.plant.render())
+                    except Exception as exc:  # no offscreen GL: keep running without frames
+                        frames = False
+                        warnings.warn(
+                            f"camera frames disabled: the plant could not render ({exc}); "
+                            "install EGL (apt-get install libegl1 libgl1 libegl-mesa0) or "
+                            "pass --no-frames",
+                            RuntimeWarning,
+                            stacklevel=2,
+                        )
+                # x_next is in this step's chart (that of its prediction); the next step's
+                # chart wraps it again
+                x = wrap_state(ep.system, rec.x_next)
+                offset = offset + (rec.x_next - x)
+                reached = bool(ep.info.goal.contains(rec.x_next) or ep.info.goal.contains(x))
+                # the GP on its plotting grid, only when somebody draws it
+                snap = _snapshot(ep, rec.tube_lo, rec.tube_hi, bound) if loggers else None
+                t_bound = time.perf_counter()
+                if gp.revision_ != revision:
+                    # the GP changed in _execute; a skipped observation leaves the tables valid
+                    bound = _bound_for(ep)
+                    revision = gp.revision_
+                rec = dataclasses.replace(rec, bound_time_s=time.perf_counter() - t_bound)
+                records.append(_Tally.of(rec, _fallback_reason(ep, rec, dec, seen)))
+                for lg in loggers:
+                    lg.log_step(rec, snap)
+                if on_step is not None:
+                    on_step(rec)
+                bar.update(k, dec.mode, dec.solve_s)
+                k += 1
+            gate.check()  # a stop asked for during the last step: the logs say interrupted
+            summary = _summary(ep, records, reached=reached, interrupted=False)
+        except BaseException as exc:
+            summary = _summary(ep, records, reached=False, interrupted=True)
+            summary["error"] = f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            bar.close()
+            for lg in begun:
+                try:
+                    lg.end(summary)
+                except Exception as exc:  # a failing logger must not hide the others
+                    sys.stderr.write(f"logger {type(lg).__name__} failed to close: {exc}\n")
+            ep.plant.close()
     return summary
+
+
+def _start_refusal(ep: Episode) -> str | None:
+    """When no return is certified from the start: the one line (:func:`safemm.reasons.
+    start_line`) printed on stderr and logged as an event of the first step."""
+    why = getattr(ep.certifier, "start_reason", None)
+    if why is None:
+        return None
+    from safemm.reasons import start_line
+
+    line = start_line(ep.info.x0, why)
+    sys.stderr.write(f"safemm: {line}\n")
+    return line
+
+
+def _fallback_reason(ep: Episode, rec: StepRecord, dec: Decision, seen: dict) -> str | None:
+    """Why a fallback step ran with no certified return in force (None otherwise)."""
+    if rec.mode != "fallback" or rec.return_certified:
+        return None
+    if ep.certifier is None:
+        return "[safety] certify = false: no return is certified"
+    if dec.voided is not None:
+        return dec.voided
+    from safemm.reasons import fallback_kind
+
+    now = ep.certifier.reasons
+    counts = {k: v - seen.get(k, 0) for k, v in now.items() if v > seen.get(k, 0)}
+    return fallback_kind(dec, counts, getattr(ep.certifier, "start_reason", None))
 
 
 def _plan_tube(ep: Episode, x, dec: Decision, bound) -> Tube | None:
@@ -717,17 +876,19 @@ def _execute(ep: Episode, k: int, x, dec: Decision, bound, t_step: float,
                 for i, nm in enumerate(system.disturbance_names) if band_excess[i] > 0
             )
             events.append(f"BAND: observation at {z[0].tolist()} lies outside the planner's band: "
-                          f"{names}; certified return sets are forgotten")
+                          f"{names}; the guarantees computed under it are dropped (the "
+                          "certificate in force, a goal plan, the certified library)")
             ep.planner.reset_library()
+            ep.controller.void("an observation outside the band dropped the certificate "
+                               "in force")
         gp.update(out.z_obs, out.w_obs)  # one observation per step (section V)
     if checked and not contained:
         events.append(f"containment violated at step {k}: state left the predicted box")
     if unsafe_hit:
         events.append(f"UNSAFE: the plant entered an unsafe box during step {k}")
     # safety actions as evaluated at the step start (what the first one applies first)
-    plan_inputs = np.array([
-        ep.controller.safety(x) if p is SAFETY else np.asarray(p, float) for p in dec.plan
-    ])
+    law = dec.law or ep.controller.safety
+    plan_inputs = np.array([law(x) if p is SAFETY else np.asarray(p, float) for p in dec.plan])
     res = dec.result if dec.result is not None else (dec.tried[-1] if dec.tried else None)
     nan_n = np.full(system.n, np.nan)
     return StepRecord(
@@ -779,12 +940,23 @@ class _Tally:
     containment_checked: bool
     contained: bool
     x_next: np.ndarray
+    fallback_reason: str | None = None
+    """Why a fallback step had no certified return (:func:`_fallback_reason`)."""
 
     @classmethod
-    def of(cls, rec: StepRecord) -> _Tally:
+    def of(cls, rec: StepRecord, fallback_reason: str | None = None) -> _Tally:
         return cls(rec.k, rec.mode, rec.solver_status, rec.solve_time_s, rec.bound_time_s,
                    rec.unsafe_hit, rec.band_violation, rec.return_certified,
-                   rec.containment_checked, rec.contained, np.array(rec.x_next, float))
+                   rec.containment_checked, rec.contained, np.array(rec.x_next, float),
+                   fallback_reason)
+
+
+def _count(values) -> dict:
+    out: dict = {}
+    for v in values:
+        if v is not None:
+            out[v] = out.get(v, 0) + 1
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
 def _summary(ep: Episode, records: list[_Tally], *, reached: bool, interrupted: bool) -> dict:
@@ -803,10 +975,15 @@ def _summary(ep: Episode, records: list[_Tally], *, reached: bool, interrupted: 
         "safe": not any(r.unsafe_hit for r in records),
         "fallback_steps": modes["fallback"],
         "band_violations": sum(r.band_violation for r in records),
+        # the first step whose observation left the band: every guarantee in force then was
+        # dropped (SafeController.void)
+        "first_band_violation_step": next((r.k for r in records if r.band_violation), None),
         "return_certified_steps": sum(bool(r.return_certified) for r in records),
         # Assumption 1 taken on trust: fallback steps with no certified return in force
         "uncertified_fallback_steps": sum(r.mode == "fallback" and not r.return_certified
                                           for r in records),
+        # why, counted by kind (safemm.reasons)
+        "uncertified_fallback_reasons": _count(r.fallback_reason for r in records),
         # steps ending outside the safe box X_s (a certified return may leave it; an
         # uncertified one leaving it is the safety net failing to hold)
         "outside_safe_steps": sum(not ep.info.safe.contains(r.x_next) for r in records),

@@ -254,10 +254,12 @@ class Planner:
             r = 0.5 * (bhi - blo)
             scale = np.where(np.isfinite(self.safe.width), 0.02 * self.safe.width, 0.02)
             r2 = 1.5 * r + scale
-            certs = self.certifier.certify(bound, np.vstack([c - r2, blo]), np.vstack([c + r2, bhi]))
+            certs = self.certifier.certify(bound, np.vstack([c - r2, blo]),
+                                           np.vstack([c + r2, bhi]), **self._ranks(2, len(todo)))
             big, own = certs[: len(todo)], certs[len(todo):]
         else:
-            big, own = [None] * len(todo), self.certifier.certify(bound, blo, bhi)
+            big, own = [None] * len(todo), self.certifier.certify(
+                bound, blo, bhi, **self._ranks(1, len(todo)))
         for k, i in enumerate(todo):
             if big[k] is not None and big[k].certified:
                 self._lib_lo = np.vstack([self._lib_lo, c[k] - r2[k]])
@@ -271,6 +273,13 @@ class Planner:
                     self._lib_hi = np.vstack([self._lib_hi, bhi[k]])
                     self._lib_cert.append(own[k])
         return out
+
+    def _ranks(self, copies: int, count: int) -> dict:
+        """The certifier's ``rank`` for ``copies`` stacked copies of ``count`` final boxes
+        ranked in order (the caller takes the first certified), when it takes one."""
+        if not getattr(self.certifier, "ranks", False):
+            return {}
+        return {"rank": np.tile(np.arange(count), copies)}
 
     # -- evaluation ---------------------------------------------------------------------
     def rollout(self, x, bound: DisturbanceBound, inputs) -> Tube:
@@ -601,6 +610,10 @@ class Planner:
                                                      * self._speed_weight)))
         rounds = [ranked[r * self.certify_top:(r + 1) * self.certify_top]
                   for r in range(self.CERTIFY_ROUNDS)] + [gentle[: self.certify_top]]
+        if getattr(self.certifier, "ranks", False):
+            # one proof of all rounds, ranked in their order: the same first certified
+            # plan as round after round, with the law's tubes stepped once
+            rounds = [[e for chunk in rounds for e in chunk]]
         sent = 0
         for chunk in rounds:
             if not chunk:

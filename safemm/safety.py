@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from safemm.box import Box
+from safemm.brake import Brake
 from safemm.interval import NUMPY_OPS
 from safemm.systems import System
 
@@ -44,68 +45,6 @@ def wrap_angle(theta, period: float = 2 * np.pi):
     """``theta`` wrapped into ``[-period / 2, period / 2)`` (rad: ``[-pi, pi)``)."""
     half = 0.5 * period
     return (np.asarray(theta, float) + half) % period - half
-
-
-@dataclass(frozen=True)
-class Brake:
-    """The car's safety action: ``a = -v / h`` saturated to ``U``, ``delta = 0``, held for
-    a step. With ``delta = 0`` the heading is frozen (eq. (13), ``beta(0) = 0``) and the
-    speed decays geometrically, so the car comes to rest within a stopping distance that
-    :meth:`stopping` bounds."""
-
-    h: float
-    """Control step (s)."""
-    input_box: Box
-    """``U``."""
-    hold: str = "step"
-
-    def __call__(self, x) -> np.ndarray:
-        x = np.asarray(x, float)
-        a = np.clip(-x[3] / self.h, self.input_box.lo[0], self.input_box.hi[0])
-        return np.array([a, 0.0])
-
-    def stopping(self, v_max: float, w_lo: float, w_hi: float, residual=None,
-                 max_steps: int = 10_000) -> np.ndarray | None:
-        """Sound bounds on ``|v|`` at the step ends of a brake from ``|v| <= v_max``.
-
-        The lost share ``w = g(X, Y)`` is only known to lie in ``[w_lo, w_hi]`` along the
-        way. Over a step the held ``a = sat(-v_k / h)`` gives
-        ``v_{k+1} = v_k + a int_0^h (1 - w) dt``: unsaturated, ``|v_{k+1}| <= rho |v_k|``
-        with ``rho = max(|w_lo|, |w_hi|)``; saturated (``|v_k| > a_max h``),
-        ``|v_{k+1}| <= max(|v_k| - (1 - w_hi) a_max h, (1 - w_lo) a_max h - |v_k|)``;
-        within the step ``|v| <= |v_k|`` (the speed moves linearly towards, and at most
-        ``|w| |v_k|`` past, zero). ``residual`` ``(r_v, r_xy)`` is a model-error bound
-        *relative to the speed* (per unit of speed: ``r_v`` m/s^2 and ``r_xy`` m/s of error
-        per m/s), as measured for the MuJoCo car (``models/README.md``); it adds
-        ``r_v h |v_k|`` per step.
-
-        Returns
-        -------
-        ndarray or None
-            ``V_0 = v_max, V_1, ...`` until ``V_k`` is below ``1e-9 v_max``, the last entry
-            being the geometric tail ``V_K / (1 - rho)`` summed (so that
-            ``h * sum(V)`` bounds the distance travelled); None when the brake cannot be
-            shown to stop (``rho >= 1`` or ``w_hi >= 1``).
-        """
-        r_v = 0.0 if residual is None else float(residual[0])
-        rho = max(abs(w_lo), abs(w_hi)) + r_v * self.h
-        a_max = min(-self.input_box.lo[0], self.input_box.hi[0])
-        if rho >= 1.0 or w_hi >= 1.0 or a_max <= 0:
-            return None
-        out = [float(v_max)]
-        v = float(v_max)
-        for _ in range(max_steps):
-            if v <= 1e-9 * max(v_max, 1e-300):
-                break
-            if v <= a_max * self.h:
-                out.append(v * rho / (1.0 - rho))  # geometric tail, summed
-                return np.array(out)
-            v = max(v - (1.0 - w_hi) * a_max * self.h, (1.0 - w_lo) * a_max * self.h - v, 0.0)
-            v += r_v * self.h * out[-1]
-            out.append(v)
-        else:
-            return None
-        return np.array(out)
 
 
 @dataclass(frozen=True)
@@ -412,6 +351,11 @@ def user_safety(obj, system: System, scenario, gp, *, spec: str = "safety.contro
                 "bound); give a feedback law (hold = 'continuous', closed_loop, ...) or set "
                 "[safety] certify = false"
             )
+        from safemm.brake import brake_refusal
+
+        why = brake_refusal(system, ctl)
+        if why is not None:
+            raise ValueError(f"{where}: {why}")
         return ctl
     missing = [a for a in ("law", "closed_loop", "equilibrium", "w_nominal")
                if not hasattr(ctl, a)]

@@ -112,6 +112,10 @@ class ScenarioTypeError(ScenarioError, TypeError):
 # User objects: "path/to/file.py:attribute" or "module:attribute"
 # ---------------------------------------------------------------------------------------
 
+AUTO_CONTROLLERS = ("auto",)
+"""``[safety] controller`` values that generate the law from the declared model
+(:mod:`safemm.autolaw`) instead of naming a user object."""
+
 _USER_MODULES: dict = {}
 """Modules loaded from files, by (resolved path, modification time): a scenario's system,
 truth and safety controller from one file share one module (and one traced system)."""
@@ -182,7 +186,8 @@ def load_user_object(spec: Any, key: str) -> Any:
             except Exception as exc:
                 del sys.modules[name]
                 raise ScenarioError(
-                    f"{key} = {spec!r}: {path.name} failed to import: {type(exc).__name__}: {exc}"
+                    f"{key} = {spec!r}: {_user_line(exc, path)} failed to import: "
+                    f"{type(exc).__name__}: {exc}"
                 ) from exc
             _USER_MODULES[cache] = module
     else:
@@ -196,6 +201,18 @@ def load_user_object(spec: Any, key: str) -> Any:
         tip = f"did you mean {hint[0]!r}?" if hint else f"it has {public}"
         raise ScenarioError(f"{key} = {spec!r}: {where!r} has no attribute {attr!r}; {tip}")
     return getattr(module, attr)
+
+
+def _user_line(exc: BaseException, path: Path) -> str:
+    """``"file.py, line N"``: where in the user's file ``exc`` was raised (the deepest
+    frame in that file; a syntax error's own line), or the file's name alone."""
+    import traceback
+
+    if isinstance(exc, SyntaxError) and exc.lineno is not None:
+        return f"{path.name}, line {exc.lineno}"
+    frames = [f for f in traceback.extract_tb(exc.__traceback__)
+              if Path(f.filename).resolve() == path]
+    return f"{path.name}, line {frames[-1].lineno}" if frames else path.name
 
 
 def _user_system(spec: str, params: dict) -> System:
@@ -349,6 +366,10 @@ def _positive(value: Any, path: str) -> float:
     return out
 
 
+INT_MAX = 2**63 - 1
+"""Largest integer a scenario key takes (int64: counts and seeds reach numpy and numba)."""
+
+
 def _int(value: Any, path: str, minimum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ScenarioTypeError(f"{path} must be an integer, got {type(value).__name__} {value!r}")
@@ -356,6 +377,8 @@ def _int(value: Any, path: str, minimum: int | None = None) -> int:
     if minimum is not None and out < minimum:
         kind = "positive" if minimum == 1 else f">= {minimum}"
         raise ScenarioError(f"{path} must be {kind}, got {out}")
+    if abs(out) > INT_MAX:
+        raise ScenarioError(f"{path} = {out} is out of range: at most 2**63 - 1 = {INT_MAX} (int64)")
     return out
 
 
@@ -432,8 +455,16 @@ class GPConfig:
     cells: tuple[int, ...] | None = None
     """Grid cells per axis of the certified tables, shape (q,) (1); None: the learner's
     default."""
+    novelty: float | None = 1.0
+    """The data rule's skip threshold in units of ``sigma_n`` (1, :class:`~safemm.gp.
+    GPLearner`): an observation is skipped where the posterior sd is at most this and the
+    observation lies in the band. The band floor near data is about ``beta novelty
+    sigma_n``; None (``"none"`` in TOML): keep every observation up to the learner's
+    ``max_obs``."""
 
     def __post_init__(self) -> None:
+        if self.novelty is not None:
+            object.__setattr__(self, "novelty", _positive(self.novelty, "gp.novelty"))
         for name in ("sigma_f", "length_scale", "sigma_n", "beta"):
             object.__setattr__(self, name, _positive(getattr(self, name), f"gp.{name}"))
         object.__setattr__(self, "bound", _str(self.bound, "gp.bound", GP_BOUNDS))
@@ -572,7 +603,10 @@ class SafetyConfig:
     target: tuple[float, ...] | None = None
     """Quadrotor: hover point ``(y, z)`` of the station keeping (m), inside the safe box.
     None: the point of the safe box (shrunk by ``margin``) farthest from every unsafe box,
-    the nearest to the start among equally far ones."""
+    the nearest to the start among equally far ones. ``controller = "auto"``: the station
+    point, all ``n`` states or one value per position-like state (unit without ``/s``);
+    None: the safe box's centre on those, 0 on the velocity-like states. A user factory
+    reads it as it documents."""
     margin: float = 0.5
     """Quadrotor: distance of the default hover point from the safe box's faces (m),
     at most half the box's width."""
@@ -585,19 +619,26 @@ class SafetyConfig:
     library: bool = True
     """Keep the boxes certified so far and accept a plan whose final box lies inside one
     without certifying it again (reset after an out-of-band observation)."""
+    returns: str = "auto"
+    """How return sets are certified: ``"stations"``, the quadrotor's hover sets at any
+    station point (:mod:`safemm.hover`: an explore plan ends inside the certified invariant
+    set of the hover law at its end), ``"tube"``, a certified return tube into the
+    invariant box of the one safety controller (:mod:`safemm.certify`), or ``"auto"``:
+    stations for the quadrotor's built-in controller, tubes otherwise."""
     controller: str | None = None
     """The safety controller, ``"path/to/file.py:attr"`` (relative to the scenario file)
     or ``"module:attr"``: a controller object (it has a ``hold`` attribute) or a factory
-    ``f(system, scenario, gp) -> controller`` (:func:`safemm.safety.user_safety`). None:
-    the system's built-in controller."""
+    ``f(system, scenario, gp) -> controller`` (:func:`safemm.safety.user_safety`);
+    ``"auto"``: a saturated LQR station keeping generated from the declared model
+    (:mod:`safemm.autolaw`, at ``target``). None: the system's built-in controller."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.certify, bool) or not isinstance(self.library, bool):
             raise ScenarioTypeError("safety.certify and safety.library must be true or false")
         if self.target is not None:
             t = _vector(self.target, "safety.target")
-            if len(t) != 2:
-                raise ScenarioError(f"safety.target must be (y, z), got {list(t)}")
+            if not len(t):
+                raise ScenarioError("safety.target must hold at least one number, got []")
             object.__setattr__(self, "target", t)
         for name in ("margin", "tau", "t_max"):
             object.__setattr__(self, name, _positive(getattr(self, name), f"safety.{name}"))
@@ -609,11 +650,12 @@ class SafetyConfig:
                 "(at most 10000)"
             )
         object.__setattr__(self, "top", _int(self.top, "safety.top", 1))
-        if self.controller is not None and not is_user_spec(_str(self.controller,
-                                                                 "safety.controller")):
+        _str(self.returns, "safety.returns", ("auto", "stations", "tube"))
+        if (self.controller is not None and self.controller not in AUTO_CONTROLLERS
+                and not is_user_spec(_str(self.controller, "safety.controller"))):
             raise ScenarioError(
-                f"safety.controller = {self.controller!r} must name 'path/to/file.py:attribute' "
-                "or 'module:attribute'"
+                f"safety.controller = {self.controller!r} must be one of {list(AUTO_CONTROLLERS)} "
+                "or name 'path/to/file.py:attribute' or 'module:attribute'"
             )
 
 
@@ -667,7 +709,7 @@ class Scenario:
     """Seed of the ``"random_wind"`` family (1); only for that truth."""
     truth_data: dict | None = None
     """The ground truth as data (``truth = "data"``): a grid, anchor points or a GP-prior
-    draw (:mod:`safemm.campaign.truthdata`); on the MuJoCo car it is painted into the
+    draw (:mod:`safemm.plants.truthdata`); on the MuJoCo car it is painted into the
     road's friction patches."""
     scene: str | None = None
     """MJCF scene file of a MuJoCo plant, relative to ``models/`` or absolute; None: the
@@ -809,8 +851,32 @@ def _box_check(box: Box, dim: int, what: str, names: tuple[str, ...]) -> None:
         )
 
 
+def _entered_check(box: Box | None, what: str, names: tuple[str, ...]) -> None:
+    """Refuse a box that no reachable box can lie inside: one with a zero-width component
+    (``lo = hi``; an unbounded component, ``[-inf, inf]``, is free, not thin). A reachable
+    box of a step has positive width wherever the GP band or the dynamics spread it, so
+    such a goal is never certified reached and such a safe box never certified returned to."""
+    if box is None:
+        return
+    thin = [i for i in range(box.dim) if box.lo[i] == box.hi[i]]
+    if thin:
+        where = "; ".join(f"{what}.lo{_name(names, i)} = {what}.hi = {float(box.lo[i])!r}" for i in thin)
+        raise ScenarioError(f"{what} has zero width ({where}): no reachable box can lie inside it; "
+                            "give it a positive width (or [-inf, inf] for a free component)")
+
+
 def _name(names: tuple[str, ...], i: int) -> str:
     return f"[{i}] ({names[i]})" if i < len(names) else f"[{i}]"
+
+
+def _inside(a: float, b: float) -> float:
+    """A point strictly inside ``(a, b)``, ``a < b``, either end possibly infinite (a free
+    component of the goal)."""
+    if math.isfinite(a) and math.isfinite(b):
+        return 0.5 * (a + b)
+    if math.isfinite(a):
+        return a + 1.0
+    return b - 1.0 if math.isfinite(b) else 0.0
 
 
 def _uncovered_point(goal: Box, boxes: list[Box]) -> np.ndarray | None:
@@ -825,7 +891,7 @@ def _uncovered_point(goal: Box, boxes: list[Box]) -> np.ndarray | None:
         for b in boxes:
             pts |= {v for v in (b.lo[i], b.hi[i]) if goal.lo[i] < v < goal.hi[i]}
         pts = sorted(pts)
-        cuts.append([0.5 * (a + b) for a, b in zip(pts[:-1], pts[1:])] or [pts[0]])
+        cuts.append([_inside(a, b) for a, b in zip(pts[:-1], pts[1:])] or [pts[0]])
     for c in product(*cuts):
         if not any(b.contains(np.array(c)) for b in boxes):
             return np.array(c)
@@ -854,10 +920,12 @@ def _check_user_truth(s: Scenario, system: System) -> None:
             f"truth = {s.truth!r} failed on GP inputs of shape (3, {q}): "
             f"{type(exc).__name__}: {exc}"
         ) from exc
-    if w.size != 3 * p:
+    if w.shape != (3, p):
+        fix = " (return w[:, None] or np.reshape(w, (-1, 1)))" if w.shape == (3,) else ""
         raise ScenarioError(
             f"truth = {s.truth!r} returned shape {w.shape} for GP inputs of shape (3, {q}); "
-            f"expected (3, {p}) ({', '.join(system.disturbance_names)})"
+            f"expected (3, {p}): it must return shape (k, {p}) "
+            f"({', '.join(system.disturbance_names)}){fix}"
         )
     if not np.all(np.isfinite(w)):
         raise ScenarioError(
@@ -896,6 +964,8 @@ def validate(s: Scenario) -> None:
         _box_check(getattr(s, key), dim, key, nm)
     for i, b in enumerate(s.unsafe):
         _box_check(b, n, f"unsafe[{i}]", names)
+    for key in ("safe", "goal", "terminal"):
+        _entered_check(getattr(s, key), key, names)
     if len(s.x0) != n:
         raise ScenarioError(
             f"x0 has {len(s.x0)} components, the system needs {n} ({', '.join(names)})"
@@ -1001,7 +1071,16 @@ def validate(s: Scenario) -> None:
 
     # plant, truth, scene, safety controller
     user = is_user_spec(s.system) and system.name not in _PLANES
-    if s.safety.controller is not None:
+    if (s.safety.controller is None and system.name == "quadrotor"
+            and s.safety.target is not None and len(s.safety.target) != 2):
+        raise ScenarioError(f"safety.target must be (y, z), got {list(s.safety.target)}")
+    if s.safety.controller in AUTO_CONTROLLERS:
+        if not hasattr(system, "function"):
+            raise ScenarioError(
+                f"safety.controller = {s.safety.controller!r} generates the law from a declared "
+                f"model; system = {s.system!r} is not declared with safemm.declare.declare"
+            )
+    elif s.safety.controller is not None:
         ctl = load_user_object(s.safety.controller, "safety.controller")
         if not callable(ctl):
             raise ScenarioTypeError(
@@ -1048,7 +1127,7 @@ def validate(s: Scenario) -> None:
             else f"[truth_data] is only used by truth = 'data', not {s.truth!r}"
         )
     if s.truth_data is not None:
-        from safemm.campaign.truthdata import TruthDataError, truth_from_data
+        from safemm.plants.truthdata import TruthDataError, truth_from_data
 
         sys_obj = s.system_obj()
         try:
@@ -1118,10 +1197,10 @@ _TOP_OPTIONAL = (
     "seed", "input_box", "unsafe", "planner", "terminal", "safety", "truth_data",
 )  # fmt: skip
 _GP_REQUIRED = ("sigma_f", "length_scale", "sigma_n", "domain_lo", "domain_hi")
-_GP_OPTIONAL = ("beta", "bound", "cells")
+_GP_OPTIONAL = ("beta", "bound", "cells", "novelty")
 _COST_REQUIRED = ("explore",)
 _COST_OPTIONAL = ("goal_dims", "explore_dims", "alpha", "altitude_index", "distance")
-_SAFETY_OPTIONAL = ("certify", "target", "margin", "tau", "t_max", "top", "library",
+_SAFETY_OPTIONAL = ("certify", "returns", "target", "margin", "tau", "t_max", "top", "library",
                     "controller")
 _PLANNER_OPTIONAL = (
     "candidates", "iterations", "elite", "integrator", "residual", "polish_candidates",
@@ -1217,6 +1296,8 @@ def scenario_from_dict(data: dict) -> Scenario:
     names, q = sys_obj.state_names, len(sys_obj.gp_inputs)
 
     gp = dict(_table(d["gp"], "gp", _GP_REQUIRED, _GP_OPTIONAL))
+    if gp.get("novelty") == "none":
+        gp["novelty"] = None
     if isinstance(gp.get("cells"), int) and not isinstance(gp["cells"], bool):
         gp["cells"] = (gp["cells"],) * q
     cost = _table(d["cost"], "cost", _COST_REQUIRED, _COST_OPTIONAL)
@@ -1376,7 +1457,15 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
                 f"no scenario file {str(path)!r} (resolved: {path.resolve()}) and no "
                 f"built-in scenario of that name; built-ins: {names}{tip}"
             )
-        text, where = path.read_text(encoding="utf-8"), str(path)
+        where = str(path)
+        raw = path.read_bytes()
+        try:  # "utf-8-sig": a byte-order mark (saved by some Windows editors) is accepted
+            text = raw.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(f"{where}: not a text (UTF-8) file, so not a scenario TOML: byte "
+                                f"0x{raw[exc.start]:02x} at offset {exc.start}") from None
+        if "\x00" in text:
+            raise ScenarioError(f"{where}: not a text file (it holds NUL bytes), so not a scenario TOML")
         base = path.resolve().parent
     try:
         data = tomllib.loads(text)
@@ -1385,7 +1474,8 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
     if base is not None:
         # user objects named by a relative file path are taken from the scenario's folder
         for table, key in ((data, "system"), (data, "truth"), (data.get("safety"), "controller")):
-            if isinstance(table, dict) and is_user_spec(table.get(key)):
+            if (isinstance(table, dict) and is_user_spec(table.get(key))
+                    and table.get(key) not in AUTO_CONTROLLERS):
                 table[key] = resolve_spec(table[key], base)
     try:
         return scenario_from_dict(data)

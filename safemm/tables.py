@@ -231,8 +231,11 @@ class TabulatedBound:
 
     def _index(self, lo, hi):
         # Cell indices covering [lo, hi]; the 1e-9 cell nudges make rounding conservative.
-        f_lo = (lo - self.origin) / self.cell - 1e-9
-        f_hi = (hi - self.origin) / self.cell + 1e-9
+        # Unbounded boxes (+-inf or near-max floats) overflow to +-inf here, which the
+        # clipping below takes to the first or last cell: expected, not worth a warning.
+        with np.errstate(over="ignore"):
+            f_lo = (lo - self.origin) / self.cell - 1e-9
+            f_hi = (hi - self.origin) / self.cell + 1e-9
         inside = np.all((lo >= self.origin) & (hi <= self.top), axis=-1)
         i0 = np.clip(np.floor(np.nan_to_num(f_lo)), 0, self.cells - 1).astype(int)
         i1 = np.clip(np.floor(np.nan_to_num(f_hi)), 0, self.cells - 1).astype(int)

@@ -101,3 +101,15 @@ def tube_violation(tube, ts, xs, idx=0):
         hi = tube.enc_hi[idx, j]
         worst = max(worst, np.max(lo - xs), np.max(xs - hi))
     return worst
+
+
+def rk4_held(f, x, u, w, h, steps):
+    """``steps`` classic RK4 steps of ``h`` of ``x' = f(x, u, w)`` with ``u`` and ``w``
+    held (a sampled law's input, a bang-bang disturbance between switches)."""
+    for _ in range(steps):
+        k1 = f(x, u, w)
+        k2 = f(x + 0.5 * h * k1, u, w)
+        k3 = f(x + 0.5 * h * k2, u, w)
+        k4 = f(x + h * k3, u, w)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x

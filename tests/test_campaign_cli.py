@@ -40,3 +40,15 @@ def test_a_folder_of_another_campaign_is_refused(tmp_path, capsys):
     spec.write_text('scenario = "car_paper"\n[campaign]\nname = "x"\nepisodes = 3\n')
     assert main(["run", str(spec), "--out", str(tmp_path / "o")]) == 2
     assert f"holds campaign 'x' with key {other.key}" in capsys.readouterr().err
+
+
+def test_without_the_campaign_extra_one_line_says_what_to_install(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name in ("ray", "pyarrow") else find_spec(name, *a))
+    assert safemm_main(["campaign", "report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["safemm campaign: error: campaigns need ray, pyarrow (the campaign extra): "
+                   "pip install -e '.[campaign]' (or pip install 'safemm[campaign]')"]

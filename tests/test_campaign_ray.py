@@ -48,8 +48,14 @@ def _spec(tmp_path: Path, episodes: int):
 
 
 @pytest.fixture(scope="module")
-def local_ray():
+def local_ray(tmp_path_factory):
     import ray
+
+    from safemm.campaign.episodes import run_episode
+
+    # one episode in this process first: the rollout kernels compile once (a cold cache on
+    # a fresh clone) and both workers load them, instead of each compiling its own
+    run_episode(_spec(tmp_path_factory.mktemp("warm"), 1), 0)
 
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     yield ray

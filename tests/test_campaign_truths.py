@@ -4,7 +4,7 @@ covariance (checked statistically)."""
 import numpy as np
 import pytest
 
-from safemm.campaign.truthdata import TruthDataError, truth_from_data
+from safemm.plants.truthdata import TruthDataError, truth_from_data
 from safemm.plants.truths import GridTruth, gp_prior_truth
 
 
@@ -109,8 +109,8 @@ def test_truth_from_data_errors_name_the_key(data, needle):
 
 
 def test_paint_ice_gives_the_mujoco_car_the_drawn_map():
-    from safemm.campaign.episodes import paint_ice
     from safemm.plants import CarPlant
+    from safemm.plants.truthdata import paint_ice
 
     plant = CarPlant(0.5)
     try:

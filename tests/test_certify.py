@@ -14,6 +14,7 @@ from safemm.loop import _bound_for, build_episode
 from safemm.reach import IntervalBound, intersects_any
 from safemm.safety import QuadReturn, make_safety
 from safemm.scenario import load_scenario
+from tests._mc import rk4_held
 
 
 def _expr(x, ops):
@@ -201,13 +202,7 @@ def test_quad_invariant_box_holds_for_sampled_law_and_bang_bang_wind(dw):
         t = k * dt
         flip = np.floor(t / switch) % 2 == 1
         w = np.where((sign > 0) ^ flip, w_hi, w_lo)
-        for _ in range(sub):
-            h = dt / sub
-            k1 = system.f(x, u, w)
-            k2 = system.f(x + 0.5 * h * k1, u, w)
-            k3 = system.f(x + 0.5 * h * k2, u, w)
-            k4 = system.f(x + h * k3, u, w)
-            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = rk4_held(system.f, x, u, w, dt / sub, sub)
         if k % 10 == 0:
             z = (x - cert.x_e) @ cert.T.T
             worst = max(worst, float(np.max(np.abs(z) / r)) - 1.0)
@@ -216,7 +211,7 @@ def test_quad_invariant_box_holds_for_sampled_law_and_bang_bang_wind(dw):
 
 
 def test_quad_certificate_is_refused_with_the_papers_band():
-    """Measured limit (README): with a band of 0.3 m/s^2 no invariant box of the station
+    """Measured limit (docs/limitations.md): with a band of 0.3 m/s^2 no invariant box of the station
     keeping fits, and certificates say so instead of passing."""
     scn, system, policy, cert, bound = _quad_certifier(0.3)
     assert cert.invariant_box(bound) is None
@@ -362,3 +357,101 @@ def test_a_declared_system_with_its_own_law_is_certified_and_holds():
     near = Box([0.8, 0.3], [0.85, 0.4])  # moving towards the wall, inputs inside U
     refused = certify_return(system, law, bound, near, unsafe=(wall,))
     assert not refused and "unsafe" in refused.reason
+
+
+def test_seeded_invariant_box_of_the_boat_is_larger_and_holds():
+    """The boat's current pushes along ``x`` only, so its smallest invariant box is tiny
+    in ``y`` and every return had to converge to it (15-26 s). The seeded box
+    (``ReturnCertifier._seeded_invariant``) is wide along ``y`` and as wide elsewhere as
+    the band needs. Oracle: 300 states of it (its corners among them) under the law
+    sampled every ``sample_dt``, a bang-bang current inside the band and RK4 between
+    samples, stay in it for 20 s."""
+    ep = build_episode(load_scenario("boat_ode"))
+    ep.plant.close()
+    law, system = ep.controller.safety, ep.system
+    c_ff = float(law.w_nominal[0])
+    bound = IntervalBound(np.array([c_ff - 0.03]), np.array([c_ff + 0.03]))
+    cert = ReturnCertifier(system, law, ep.info.unsafe, ep.info.safe)
+    small = cert._smallest_invariant(bound)
+    inv = cert.invariant_box(bound)
+    assert small is not None and inv is not None
+    r, xlo, xhi = inv
+    slo, shi = cert._x_box(-small[None], small[None])
+    assert (xhi[1] - xlo[1]) > 10 * (shi[0, 1] - slo[0, 1])  # y: far wider
+    assert np.all(xlo >= ep.info.safe.lo) and np.all(xhi <= ep.info.safe.hi)
+    rng = np.random.default_rng(11)
+    z = rng.uniform(-r, r, size=(300, 4))
+    z[:16] = np.array(np.meshgrid(*[[-1.0, 1.0]] * 4, indexing="ij")).reshape(4, -1).T * r
+    x = cert.x_e + z @ cert.V.T
+    switch = rng.uniform(0.1, 2.0, size=300)
+    sign = rng.choice([-1.0, 1.0], size=300)
+    dt, sub = law.sample_dt, 4
+    worst = -1.0
+    for k in range(int(20.0 / dt)):
+        u = np.stack(law.law(list(x.T), NUMPY_OPS), -1)
+        flip = np.floor(k * dt / switch) % 2 == 1
+        w = np.where((sign > 0) ^ flip, bound.hi[0], bound.lo[0])[:, None]
+        x = rk4_held(system.f, x, u, w, dt / sub, sub)
+        if k % 5 == 0:
+            zz = (x - cert.x_e) @ cert.T.T
+            worst = max(worst, float(np.max(np.abs(zz) / r)) - 1.0)
+            assert np.all((x >= xlo - 1e-12) & (x <= xhi + 1e-12)), k
+    assert worst <= 1e-9, worst
+    # the corners reach the boundary's neighbourhood: the oracle is not idle
+    assert worst > -0.5
+
+
+class _DampedStation:
+    """``a = -2 p - 3 v`` on a cart with an unknown drag ``c(p) v``: the unknown enters
+    through ``v``, so ``J_w = 0`` at the equilibrium."""
+
+    hold = "continuous"
+    sample_dt = 0.0
+    equilibrium = np.array([0.0, 0.0])
+    w_nominal = np.array([0.5])
+
+    def law(self, x, ops):
+        p, v = x
+        return (p * (-2.0) + v * (-3.0),)
+
+    def closed_loop(self, x, w, ops):
+        (a,) = self.law(x, ops)
+        return [x[1], a - x[1] * w[0]]
+
+    def __call__(self, x):
+        return np.array([self.law(list(np.asarray(x, float)), NUMPY_OPS)[0]])
+
+
+def test_a_law_whose_band_vanishes_at_rest_is_certified_and_holds():
+    """The certifier shaped its coordinates by the band's channels at the equilibrium and
+    divided by zero when none acted there (issue 21's note): the drag ``c(p) v`` vanishes at
+    rest. Now certified, and 40 Monte Carlo trajectories (bang-bang drag in the band) stay
+    in the certificate's boxes."""
+    declare = pytest.importorskip("safemm.declare").declare
+    system = declare(
+        "cart_drag", states={"p": "m", "v": "m/s"}, inputs={"a": "m/s^2"},
+        unknowns={"c": ("1/s", ("p",))}, input_box=([-4.0], [4.0]),
+        f=lambda x, u, w: [x[1], u[0] - x[1] * w[0]],
+    )
+    law = _DampedStation()
+    bound = IntervalBound(np.array([0.3]), np.array([0.7]))
+    start = Box([0.3, -0.3], [0.5, 0.0])
+    with np.errstate(all="raise"):
+        cert = certify_return(system, law, bound, start)
+    assert cert, cert.reason
+    rng = np.random.default_rng(8)
+    x0 = start.lo + rng.uniform(size=(40, 2)) * (start.hi - start.lo)
+    x0[:4] = np.array([[0.3, -0.3], [0.3, 0.0], [0.5, -0.3], [0.5, 0.0]])
+    period = rng.uniform(0.1, 1.0, size=40)
+    t_end = float(cert.t[-1]) + 5.0
+    grid = np.linspace(0.0, t_end, 301)
+    for j in range(40):
+        def rhs(t, x, j=j):
+            c = 0.7 if np.floor(t / period[j]) % 2 == 0 else 0.3
+            return [x[1], law(x)[0] - x[1] * c]
+
+        sol = solve_ivp(rhs, (0.0, t_end), x0[j], method="DOP853", t_eval=grid,
+                        rtol=1e-10, atol=1e-12, max_step=0.01)
+        for t, x in zip(sol.t, sol.y.T):
+            lo, hi = cert.box_at(t)
+            assert np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9), (j, t, x, lo, hi)

@@ -87,6 +87,12 @@ def test_signal_mid_run_leaves_readable_logs(tmp_path, sig, status):
     scn_path.write_text(scenario_to_toml(unreachable(load_scenario("car_paper"), 5000)))
     rrd, mcap, js = tmp_path / "run.rrd", tmp_path / "run.mcap", tmp_path / "s.json"
     env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    # compiled first, so that the signal meets steps and not a compile (once, in a CI
+    # emulation on an empty cache, the run did not end within 60 s of SIGINT; not
+    # reproduced in 16 runs since, warm or cold)
+    subprocess.run(SAFEMM + ["run", "--scenario", str(scn_path), "--steps", "1", "--no-rrd",
+                             "--no-mcap", "--no-progress"], env=env, capture_output=True,
+                   timeout=1800, check=True)
     proc = subprocess.Popen(
         SAFEMM + ["run", "--scenario", str(scn_path), "--steps", "5000", "--rrd", str(rrd),
                   "--mcap", str(mcap), "--summary-json", str(js), "--no-progress"],
@@ -100,7 +106,15 @@ def test_signal_mid_run_leaves_readable_logs(tmp_path, sig, status):
         time.sleep(0.2)
     assert proc.poll() is None, "the run ended before the signal"
     proc.send_signal(sig)
-    out, err = proc.communicate(timeout=60)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)  # the run's threads, dumped by faulthandler
+        time.sleep(3)
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail("the run did not end within 60 s of the signal; its stderr ends:\n"
+                    + err.decode(errors="replace")[-6000:])
     assert proc.returncode == status, err.decode()
     assert json.loads(js.read_text())["interrupted"] is True
     assert "INTERRUPTED" in out.decode() and "Traceback" not in err.decode()

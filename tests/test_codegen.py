@@ -147,9 +147,14 @@ CASES = {
     "ieee3": (ieee_system, SineBand([0.3], [0.2], 0.05, (0, 1)), 4.0,
               Box([2.0, -0.1, -0.2], [2.1, 0.1, 0.2]), 0.1, 4),
 }
+# ieee3's and the car's slopes are checked by default (test_generated_slopes_are_the_numpy_
+# inclusion); their tubes compile kernels of their own (33 s and 26 s cold), so they run
+# with -m slow (the quadrotor's and the boat's tubes stay in the default suite)
+TUBE_CASES = [pytest.param(n, marks=pytest.mark.slow) if n in ("ieee3", "car") else n
+              for n in sorted(CASES)]
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize("name", TUBE_CASES)
 def test_generated_tubes_are_the_numpy_tubes(name):
     """Tubes of the generated kernel and of the numpy path of the same declared system,
     bit for bit: a partial last block, a residual, a point start box and a box; and with
@@ -186,6 +191,7 @@ def test_generated_tubes_are_the_numpy_tubes(name):
     assert np.all(np.isneginf(b.lo[~ok][:, -1])) and np.all(np.isposinf(b.enc_hi[~ok][:, -1]))
 
 
+@pytest.mark.slow  # a kernel of its own (30 s cold); the declared boat's oracle runs by default
 def test_generated_tube_of_a_random_graph_is_within_ulps_and_sound():
     """A random graph with library functions on states: the generated tube's boxes are
     the numpy path's up to the libraries' ulps (most bit for bit), the same sequences
@@ -406,7 +412,64 @@ def test_generated_source_is_plain_numba():
     src = codegen.source(declare_car(), "abc")
     compile(src, "<generated>", "exec")
     assert "KEY = 'abc'" in src and "for lane in range(BLOCK):" in src
-    assert "make_block(_emb, _pre, NAUX)" in src
+    assert "make_block(_emb, _pre, NAUX, tag=\"k\" + KEY[:24])" in src
     # the car's input-only terms (beta, sin(beta)) are not in the lane loop
     emb = src[src.index("def _emb"):src.index("def _pre")]
     assert "math.tan" not in emb and "math.atan" not in emb
+
+
+def test_every_block_compiles_under_a_name_of_its_own():
+    """numba names a compiled function by its qualified name and a per-process counter.
+    Every block is a closure of ``make_block``, so two blocks compiled in different
+    processes could get one symbol, and a process loading both from the cache ran one
+    system's embedding for the other (a 4-state rover gave boxes with two states at 0
+    after a 2-state system's kernel was loaded). Each block, and the closures it calls,
+    carries its tag in its name."""
+    names = set()
+    for blk in (_kernels._block_car, _kernels._block_quad, _kernels._block_car_scored,
+                _kernels._block_quad_scored, codegen.kernel(ieee_system()).module._block):
+        names.add(blk.py_func.__qualname__)
+    assert len(names) == 5
+    gen = codegen.kernel(ieee_system())
+    assert gen.module._block.py_func.__qualname__.endswith("_k" + gen.key[:24])
+
+
+_ONE = """
+import json, sys
+import numpy as np
+from pathlib import Path
+from safemm.loop import build_episode, _bound_for
+from safemm.scenario import load_scenario
+out = {}
+for name in sys.argv[1:]:
+    ep = build_episode(load_scenario(Path("tests/scenarios/auto") / f"{name}.toml"))
+    ep.plant.close()
+    U = ep.planner.input_box
+    rng = np.random.default_rng(0)
+    seq = U.lo + rng.uniform(size=(8, ep.planner.horizon, len(U.lo))) * (U.hi - U.lo)
+    t = ep.planner.rollout(np.array(ep.info.x0, float), _bound_for(ep), seq)
+    out[name] = [t.lo[:, -1].tolist(), t.hi[:, -1].tolist()]
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_kernels_compiled_in_two_processes_load_side_by_side(tmp_path):
+    """Two declared systems' kernels compiled by two processes into one cache (after a
+    third system's run has cached the shared functions, so that both compile the same
+    sequence of functions), then loaded by a fourth: each gives the boxes its own process
+    gave. Before the blocks' tags, the rover's boxes came out of the 2-state kernel."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, SAFEMM_CACHE=str(tmp_path), NUMBA_CACHE_DIR=str(tmp_path / "nb"))
+
+    def run(*names):
+        out = subprocess.run([sys.executable, "-c", _ONE, *names], capture_output=True,
+                             text=True, cwd=root, timeout=1200, env=env)
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    run("gantry")  # the shared functions compiled and cached: the next two compile alike
+    alone = {**run("drag_di"), **run("rover")}
+    both = run("drag_di", "rover")
+    for name in ("drag_di", "rover"):
+        np.testing.assert_array_equal(np.array(both[name]), np.array(alone[name]))

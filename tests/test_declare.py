@@ -373,6 +373,7 @@ def _laws(band, system, T, rng):
     return laws
 
 
+@pytest.mark.slow  # the numpy path; the generated path's oracle is in test_codegen.py
 def test_declared_boat_tubes_contain_monte_carlo_trajectories():
     system = drag_boat()
     assert system.self_dependent == (False, True, True, False)
@@ -521,5 +522,8 @@ def test_field_matches_the_builtin_quadrotor_on_duals():
     x = rng.uniform(-1, 1, size=(6, 20))
     np.testing.assert_allclose(np.array(declared.field(x, x[:2], x[:2], NUMPY_OPS)),
                                np.array(QUAD.field(x, x[:2], x[:2], NUMPY_OPS)), rtol=1e-14)
-    with pytest.raises(ValueError, match="no atan in"):
-        declare_car().field([0.0] * 4, [0.0] * 2, [0.0], NUMPY_OPS)
+    # atan is supported now (issue 21): the car's field through ops equals its f
+    car = declare_car()
+    xc = rng.uniform(-0.3, 0.3, size=(7, 20))
+    got = np.array(car.field(xc[:4], xc[4:6], xc[6:], NUMPY_OPS))
+    np.testing.assert_allclose(got.T, car.f(xc[:4].T, xc[4:6].T, xc[6:].T), rtol=1e-12)

@@ -184,9 +184,10 @@ def test_cli_replay_tells_corrupted_from_cut(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "bad.mcap is a corrupted MCAP file" in err and "writer killed" not in err
     assert not (tmp_path / "bad.rrd").exists()  # nothing written from a damaged file
-    with pytest.warns(UserWarning, match="truncated"):
+    with warnings.catch_warnings():  # the command says it in one line, not in a warning too
+        warnings.simplefilter("error")
         assert main(["replay", str(tmp_path / "cut.mcap"), "--rrd", str(tmp_path / "cut.rrd")]) == 0
     err = capsys.readouterr().err
-    assert "no footer (writer killed)" in err and "corrupted" not in err
+    assert "cut short (no footer: the writer was killed)" in err and "corrupted" not in err
     rc, text = rrd_verify(tmp_path / "cut.rrd")
     assert rc == 0, text

@@ -5,6 +5,7 @@ Markdown summary at the last step."""
 from __future__ import annotations
 
 import collections
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -97,8 +98,11 @@ def test_blueprint_holds_the_views_and_their_entities_per_system(recorded):
 def test_blueprint_without_mjcf_or_gp_has_no_world_view():
     info, _, _ = fake_run("car", 1)
     views = _views(default_blueprint(info))
-    assert not any(isinstance(v, rrb.Spatial3DView) for v in views)
+    # an ODE run draws its main plane in 3-D (safemm.logging.rerun_world.PlaneWorld)
+    assert any(isinstance(v, rrb.Spatial3DView) for v in views)
     assert not any(v.name == "camera" for v in views)
+    views = _views(default_blueprint(dataclasses.replace(info, plant="mujoco")))
+    assert not any(isinstance(v, rrb.Spatial3DView) for v in views)
     with pytest.raises(TypeError, match="RunInfo"):
         default_blueprint("car")
 

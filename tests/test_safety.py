@@ -37,7 +37,9 @@ def _quad_return(wind_ff=(0.0, 0.0), target=None):
                                     target=target)
 
 
-@pytest.mark.parametrize("wind", [ReferenceWind(), RandomWind(1), RandomWind(2)],
+@pytest.mark.parametrize("wind", [ReferenceWind(),
+                                  pytest.param(RandomWind(1), marks=pytest.mark.slow),
+                                  pytest.param(RandomWind(2), marks=pytest.mark.slow)],
                          ids=["reference", "random1", "random2"])
 def test_quad_return_recovers_from_the_box(wind):
     scn, system, policy = _quad_return(wind_ff=tuple(wind(np.array([[-1.0]]))[0]))

@@ -279,7 +279,7 @@ def test_the_boat_law_certifies_a_return_from_downstream_of_the_pier():
 
 
 def test_the_boat_reaches_the_dock_safely_with_every_return_certified():
-    """``boat_ode`` end to end (planner seed 4, README "Bring your own system"): the dock
+    """``boat_ode`` end to end (planner seed 4, docs/user_systems.md, "Measured: the boat"): the dock
     is reached without an unsafe entry, a containment miss or an observation outside the
     band, and every step that is not part of the goal plan has a certified return."""
     import dataclasses

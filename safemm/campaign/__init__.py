@@ -8,8 +8,9 @@ Modules: :mod:`~safemm.campaign.spec` (the TOML spec), :mod:`~safemm.campaign.ep
 (one episode's draws, scenario, plant and row), :mod:`~safemm.campaign.runner` (Ray),
 :mod:`~safemm.campaign.results` (Parquet), :mod:`~safemm.campaign.stats`
 (Clopper-Pearson), :mod:`~safemm.campaign.record` (re-runs with recordings),
-:mod:`~safemm.campaign.report` (HTML), :mod:`~safemm.campaign.truthdata` (truths as data),
-:mod:`~safemm.campaign.cli` (``safemm campaign``).
+:mod:`~safemm.campaign.report` (HTML), :mod:`~safemm.campaign.cli` (``safemm campaign``).
+Truths as data (a drawn ice map painted into the MuJoCo car's road) are a plant concept:
+:mod:`safemm.plants.truthdata`.
 """
 
 from safemm.campaign.spec import CampaignSpec, CampaignSpecError, load_spec, spec_from_dict

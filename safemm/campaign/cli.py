@@ -6,19 +6,33 @@
     safemm campaign record DIR --episode 12        # re-run one with .rrd / .mcap
     safemm campaign report DIR                     # DIR/report.html, DIR/summary.json
 
-Exit status: 0 done, 2 bad input, 130 interrupted (the finished rows are kept).
+Campaigns need the ``campaign`` extra (Ray, PyArrow, Matplotlib):
+``pip install -e '.[campaign]'`` in a checkout, ``pip install 'safemm[campaign]'``
+otherwise; without it every action stops with one line saying so.
+
+Exit status: 0 done, 2 bad input (or the extra missing), 130 interrupted (the finished
+rows are kept).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import json
 import os
 import sys
 from pathlib import Path
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "missing_extra"]
+
+EXTRA = ("ray", "pyarrow", "matplotlib")
+"""The modules of the ``campaign`` extra (pyproject.toml)."""
+
+
+def missing_extra() -> list[str]:
+    """The modules of the ``campaign`` extra that are not installed."""
+    return [name for name in EXTRA if importlib.util.find_spec(name) is None]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,7 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--overwrite", action="store_true", help="record again episodes that have files")
     rep = sub.add_parser("report", help="write DIR/report.html and DIR/summary.json")
     rep.add_argument("folder", type=Path, metavar="DIR")
-    rep.add_argument("--out", type=Path, help="HTML file (default DIR/report.html)")
+    rep.add_argument("--out", type=Path, help="HTML file (default DIR/report.html, rewritten)")
+    rep.add_argument("--force", action="store_true",
+                     help="let --out replace an existing file")
     rep.add_argument("--json", action="store_true", help="also print the summary as JSON")
     return p
 
@@ -65,6 +81,21 @@ def _spec_of_folder(folder: Path):
     return spec
 
 
+def _check_folder(folder: Path) -> None:
+    """Raise ValueError (naming ``--out``) unless ``folder`` can hold a campaign's
+    results: a folder (a new one, or one to resume), never an existing file."""
+    anc = Path(folder)
+    if anc.exists() and not anc.is_dir():
+        raise ValueError(f"--out {folder} is an existing file, not a results folder: choose a folder "
+                         "(a new one, or one to resume)")
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise ValueError(f"--out {folder}: {anc} is a file, not a folder")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {folder}: the folder {anc} is not writable")
+
+
 def _run(args) -> int:
     from safemm.campaign.record import record_episodes, select_worst
     from safemm.campaign.report import terminal_lines, write_report
@@ -82,6 +113,7 @@ def _run(args) -> int:
         if v is not None and v < 1:
             raise ValueError(f"--{name} must be positive, got {v}")
     folder = args.out or Path("logs") / "campaigns" / spec.name
+    _check_folder(folder)
     if not args.no_progress:
         print(f"campaign {spec.name}: {spec.episodes} episodes of {spec.base.name} -> {folder}",
               file=sys.stderr)
@@ -131,6 +163,16 @@ def _record(args) -> int:
 def _report(args) -> int:
     from safemm.campaign.report import terminal_lines, write_report
 
+    if args.out is not None:
+        out = args.out.resolve()
+        own = {(args.folder / n).resolve() for n in ("episodes.parquet", "campaign.json",
+                                                     "summary.json")}
+        if out in own or out == args.folder.resolve():
+            raise ValueError(f"--out {args.out} is one of the campaign's own files: choose "
+                             "another path")
+        if out.exists() and (not out.is_file() or out.stat().st_size > 0) and not args.force:
+            raise FileExistsError(f"--out {args.out} exists: choose another path, or pass "
+                                  "--force to replace it")
     path, summary = write_report(args.folder, args.out)
     print("\n".join(terminal_lines(summary)))
     if args.json:
@@ -142,11 +184,17 @@ def _report(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``safemm campaign``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    missing = missing_extra()
+    if missing:
+        print(f"safemm campaign: error: campaigns need {', '.join(missing)} (the campaign "
+              "extra): pip install -e '.[campaign]' (or pip install 'safemm[campaign]')",
+              file=sys.stderr)
+        return 2
     from safemm.campaign.results import FolderMismatchError
     from safemm.campaign.spec import CampaignSpecError
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    args = build_parser().parse_args(argv)
     try:
         if args.action == "run":
             return _run(args)
@@ -154,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
             return _record(args)
         return _report(args)
     except (CampaignSpecError, FolderMismatchError, ValueError, TypeError, FileNotFoundError,
-            RuntimeError) as exc:
+            FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError, RuntimeError) as exc:
         msg = " ".join(str(exc).split())
         print(f"safemm campaign: error: {msg}", file=sys.stderr)
         return 2

@@ -27,7 +27,6 @@ __all__ = [
     "episode_scenario",
     "episode_truth",
     "episode_plant",
-    "paint_ice",
     "run_episode",
     "summary_fields",
 ]
@@ -162,43 +161,6 @@ def episode_truth(spec: CampaignSpec, params: EpisodeParams):
     )
 
 
-def paint_ice(plant, truth) -> np.ndarray:
-    """Give a MuJoCo :class:`~safemm.plants.CarPlant`'s road patches the ice map
-    ``truth`` ``(X, Y) -> g``: friction ``mu_dry (1 - g(patch centre))`` (the traction
-    law reads it every physics step, so this changes the physics and the plant's truth
-    together), shaded like ``safemm.plants.icy_road``.
-
-    Returns
-    -------
-    ndarray, shape (nx, ny)
-        The lost share ``g`` of every patch.
-
-    Raises
-    ------
-    ValueError
-        If ``g >= 1`` somewhere (the friction would not be positive), naming the patch.
-    """
-    x0, y0, s, nx, ny = plant.grid
-    xs = x0 + s * (np.arange(nx) + 0.5)
-    ys = y0 + s * (np.arange(ny) + 0.5)
-    centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
-    g = np.asarray(truth(centres), float)[..., 0]
-    if np.max(g) >= 1.0:
-        i, j = np.unravel_index(np.argmax(g), g.shape)
-        raise ValueError(
-            f"ice map gives g = {g[i, j]:.4g} >= 1 at the patch centred ({xs[i]:.3g}, "
-            f"{ys[j]:.3g}): the friction mu_dry (1 - g) would not be positive; clip the truth"
-        )
-    ids = plant.patch_at(centres)
-    m = plant.model
-    m.geom_friction[ids, 0] = plant.mu_dry * (1.0 - g)
-    shade = 0.35 + 0.6 * np.clip(g / 0.25, 0.0, 1.0)
-    m.geom_rgba[ids, 0] = 0.3 + 0.48 * shade
-    m.geom_rgba[ids, 1] = 0.3 + 0.6 * shade
-    m.geom_rgba[ids, 2] = 0.35 + 0.65 * shade
-    return g
-
-
 def _move_markers(plant, scn, params: EpisodeParams) -> None:
     """Move the MJCF's (visual) unsafe-box markers with the shifted boxes."""
     import mujoco
@@ -219,8 +181,8 @@ def episode_plant(spec: CampaignSpec, params: EpisodeParams, scn):
     """The episode's plant: the scenario's kind with the episode's truth (a GP-prior draw
     on an ODE plant or as the quadrotor's wind, painted into the MuJoCo car's road) and,
     on MuJoCo, the unsafe-box markers moved with the shifted boxes."""
-    from safemm.campaign.truthdata import plant_with_truth
     from safemm.loop import make_scenario_plant
+    from safemm.plants.truthdata import plant_with_truth
 
     system = scn.system_obj()
     truth = episode_truth(spec, params)

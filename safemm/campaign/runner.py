@@ -48,8 +48,7 @@ class EpisodeWorker:
         plant (cheap to build; the kernels depend on the system, not the plant)."""
         from threadpoolctl import threadpool_limits
 
-        from safemm.loop import run_scenario
-        from safemm.plants import make_plant
+        from safemm.loop import make_scenario_plant, run_scenario
 
         t0 = time.perf_counter()
         base = self.spec.base
@@ -59,7 +58,8 @@ class EpisodeWorker:
                                       truth="reference_ice" if base.system == "car" else
                                       ("reference_wind" if base.truth == "scene" else base.truth))
         system = scn.system_obj()
-        plant = make_plant("ode", system.name, h=scn.h, system=system)
+        # the scenario's own ODE plant: its truth (a user's function, "data", a built-in)
+        plant = make_scenario_plant(scn, system)
         with threadpool_limits(1):
             run_scenario(scn, plant=plant, progress=False)
         return time.perf_counter() - t0
@@ -303,9 +303,8 @@ def _dispatch(spec, store, todo, run, stop, address, workers, progress, flush_ev
         except RayError as exc:  # the warm-up failed: no episode could run either
             for _, a in pending:
                 ray.kill(a, no_restart=True)
-            text = " ".join(str(exc).split())
             raise RuntimeError(f"a campaign worker failed to start (warm-up of "
-                               f"{spec.base.name!r}): {text[-600:]}") from exc
+                               f"{spec.base.name!r}): {_root_cause(exc)}") from exc
         for (slot, a), info in zip(pending, infos):
             actors[slot] = (a, info["pid"])
             run.workers += 1
@@ -388,6 +387,16 @@ def _dispatch(spec, store, todo, run, stop, address, workers, progress, flush_ev
                 pass
         if owned:
             ray.shutdown()
+
+
+def _root_cause(exc: BaseException) -> str:
+    """The one line that says why: the last ``SomeError: message`` line of a (remote)
+    traceback, else its last non-empty line."""
+    import re
+
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    errs = [ln for ln in lines if re.match(r"^[\w.]*(Error|Exception|Exit)\b", ln)]
+    return (errs[-1] if errs else lines[-1] if lines else type(exc).__name__)[:600]
 
 
 def _error_row(spec: CampaignSpec, index: int, text: str, attempts: int) -> dict:

@@ -67,12 +67,21 @@ TRUTH_KINDS = ("base", "gp_prior", "random_wind")
 """How an episode's ground truth is chosen: the base scenario's, a draw from the GP prior
 of the scenario's kernel, or the seeded random wind family (quadrotor)."""
 
-# which (system, plant) pairs each truth kind serves
+# which (system, plant) pairs each truth kind serves ("user": a user system, e.g. declared)
 _TRUTH_USE = {
-    "base": {("car", "ode"), ("car", "mujoco"), ("quadrotor", "ode"), ("quadrotor", "mujoco")},
-    "gp_prior": {("car", "ode"), ("car", "mujoco"), ("quadrotor", "ode"), ("quadrotor", "mujoco")},
+    "base": {("car", "ode"), ("car", "mujoco"), ("quadrotor", "ode"), ("quadrotor", "mujoco"),
+             ("user", "ode"), ("user", "mujoco")},
+    "gp_prior": {("car", "ode"), ("car", "mujoco"), ("quadrotor", "ode"), ("quadrotor", "mujoco"),
+                 ("user", "ode")},
     "random_wind": {("quadrotor", "ode"), ("quadrotor", "mujoco")},
 }
+
+
+def _system_kind(base: Scenario) -> str:
+    """``"car"``, ``"quadrotor"`` or ``"user"`` (any other system, e.g. declared)."""
+    return base.system if base.system in ("car", "quadrotor") else "user"
+
+
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
@@ -388,11 +397,12 @@ def _parse_truth(data: Any, base: Scenario) -> TruthSpec:
         ("sigma_f", "length_scale", "mean", "margin", "step", "clip"),
     )  # fmt: skip
     kind = _str(d["kind"], "campaign.truth.kind", TRUTH_KINDS)
-    if (base.system, base.plant) not in _TRUTH_USE[kind]:
-        ok = [k for k, use in _TRUTH_USE.items() if (base.system, base.plant) in use]
+    use = (_system_kind(base), base.plant)
+    if use not in _TRUTH_USE[kind]:
+        ok = [k for k, u in _TRUTH_USE.items() if use in u]
         raise CampaignSpecError(
-            f"campaign.truth.kind = {kind!r} does not serve the {base.system} on the "
-            f"{base.plant!r} plant; use one of {ok}"
+            f"campaign.truth.kind = {kind!r} does not serve the {base.system_obj().name} on "
+            f"the {base.plant!r} plant; use one of {ok}"
         )
     extra = [k for k in d if k != "kind"]
     if kind != "gp_prior" and extra:
@@ -569,7 +579,11 @@ def load_spec(path: str | Path) -> CampaignSpec:
         raise FileNotFoundError(
             f"no campaign file {str(path)!r} (resolved: {p.resolve()}); specs in ./campaigns: {known}"
         )
-    text = p.read_text(encoding="utf-8")
+    try:  # "utf-8-sig": a byte-order mark is accepted
+        text = p.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise CampaignSpecError(f"{p}: not a text (UTF-8) file, so not a campaign TOML: byte at "
+                                f"offset {exc.start}") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

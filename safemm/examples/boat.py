@@ -1,5 +1,5 @@
-"""A boat crossing a river: the worked example of a user system (README, "Bring your own
-system").
+"""A boat crossing a river: the worked example of a user system (``docs/user_systems.md``,
+"The worked example: a boat with a hand-written law").
 
 The river flows along ``x`` (downstream, m); ``y`` (m) is the distance from the south
 bank, which the boat leaves from a pier to reach a dock near the north bank at

@@ -171,7 +171,7 @@ def default_blueprint(info: RunInfo, gp: GPSnapshot | None = None) -> rrb.Bluepr
     planes = [tuple(info.plane)] + [tuple(p) for p in info.extra_planes]
     scene = rrb.Tabs(*[_plane_view(info, p) for p in planes], name="planes")
     eye = world_eye(info)
-    if info.mjcf_path:
+    if info.mjcf_path or info.plant == "ode":  # an ODE plant: safemm.logging.rerun_world.PlaneWorld
         world = rrb.Spatial3DView(origin="world", contents=["+ /world/**", "- /world/hidden/**"], name=VIEW_NAMES["world"],
                                   background=(255, 255, 255), eye_controls=eye, line_grid=rrb.LineGrid3D(visible=False))
         left = rrb.Vertical(scene, world, row_shares=[1, 1])

@@ -34,7 +34,8 @@ from safemm.logging.mcap_log import TOPICS
 from safemm.logging.rerun_log import RerunLogger
 from safemm.records import MODES, GPSnapshot, RunInfo, StepRecord
 
-__all__ = ["replay", "read_run", "RecordedRun", "rebuilt_summary", "CorruptMcapError"]
+__all__ = ["replay", "read_run", "RecordedRun", "rebuilt_summary", "CorruptMcapError", "NotMcapError",
+           "CutShortMcapError", "RecordingNotDelivered"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -46,6 +47,37 @@ leaves the chunk it was filling with its placeholder length (2^64 - 1), past any
 class CorruptMcapError(ValueError):
     """An MCAP file whose bytes are damaged (not merely cut short); the message names the
     file and the reader's error."""
+
+
+class NotMcapError(ValueError):
+    """A file that is not an MCAP file at all (it does not start with MCAP's magic: an
+    ``.rrd``, a text file, random bytes); the message names the file."""
+
+
+class CutShortMcapError(ValueError):
+    """An MCAP file cut short before its first message (an empty file, a part of the
+    magic, a header only): nothing to replay; the message names the file."""
+
+
+def _not_mcap(data: bytes, name: str) -> ValueError:
+    """The error for ``data`` that does not start with MCAP's magic."""
+    if _MAGIC.startswith(data):
+        return CutShortMcapError(f"{name} is cut short: {len(data)} bytes, not even MCAP's 8-byte magic; "
+                                 "nothing to replay")
+    if data.startswith((b"RRF2", b"RRF0", b"RRF1")):
+        return NotMcapError(f"{name} is not an MCAP file but a rerun recording: open it with `rerun {name}`")
+    head = data[:8].hex(" ")
+    return NotMcapError(f"{name} is not an MCAP file (it starts with the bytes {head}, not MCAP's magic "
+                        f"{_MAGIC.hex(' ')})")
+
+
+class RecordingNotDelivered(RuntimeError):
+    """:func:`replay` could not deliver the whole recording to its sink (a full disk);
+    :attr:`summary` is the run's summary all the same, :attr:`reason` rerun's word."""
+
+    def __init__(self, reason: str, summary: dict) -> None:
+        super().__init__(f"the recording was not fully delivered: {reason}")
+        self.reason, self.summary = reason, summary
 
 
 class RecordedRun:
@@ -125,7 +157,7 @@ def _open(source: str | Path | bytes | BinaryIO) -> bytes:
 def _cut_or_corrupt(exc: Exception, data: bytes, name: str) -> None:
     """Return if ``exc`` means the data was cut short (the writer was killed); raise
     :class:`CorruptMcapError` if the bytes are damaged."""
-    if isinstance(exc, _CUT_SHORT) and not data.endswith(_MAGIC):
+    if isinstance(exc, _CUT_SHORT) and not (len(data) > 2 * len(_MAGIC) and data.endswith(_MAGIC)):
         return
     what = " ".join(str(exc).split()) or "the data ends inside a record of a file that has its closing magic"
     raise CorruptMcapError(f"{name} is a corrupted MCAP file ({type(exc).__name__}: {what}); not replayed") from None
@@ -142,6 +174,10 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
 
     Raises
     ------
+    NotMcapError
+        If the data does not start with MCAP's magic (an ``.rrd``, random bytes).
+    CutShortMcapError
+        If the file was cut short before its first message (nothing to replay).
     CorruptMcapError
         If the file's bytes are damaged (CRC mismatch, invalid record), as opposed to cut.
     ValueError
@@ -149,8 +185,12 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
     """
     data = _open(source)
     name = str(source) if isinstance(source, (str, Path)) else "<stream>"
+    if not data.startswith(_MAGIC):
+        raise _not_mcap(data, name)
     run = RecordedRun()
-    run.truncated = not data.endswith(_MAGIC)
+    # a whole file ends with the magic after its header and footer (an 8-byte file of
+    # the magic alone is cut short, not complete)
+    run.truncated = not (len(data) > 2 * len(_MAGIC) and data.endswith(_MAGIC))
     try:
         for md in NonSeekingReader(io.BytesIO(data), validate_crcs=True).iter_metadata():
             run.metadata[md.name] = dict(md.metadata)
@@ -186,7 +226,10 @@ def read_run(source: str | Path | bytes | BinaryIO) -> RecordedRun:
         _cut_or_corrupt(exc, data, name)
         run.truncated = True
     if run.info is None:
-        raise ValueError("no /run/info message in the MCAP: not a safemm run, or cut before its first step")
+        if run.truncated:
+            raise CutShortMcapError(f"{name} was cut short ({len(data)} bytes) before its first message; "
+                                    "nothing to replay")
+        raise ValueError(f"{name} is an MCAP file but not a safemm run (no /run/info message)")
     run.gp0 = gps.get(-1)
     for d in sorted(records, key=lambda r: int(r["k"])):
         rec = codec.record_from_json(d)
@@ -282,6 +325,8 @@ def replay(path: str | Path | bytes | BinaryIO | RecordedRun, recording: rr.Reco
     ------
     CorruptMcapError
         If the file is damaged (see :func:`read_run`).
+    RecordingNotDelivered
+        If the recording could not be delivered to its sink (a full disk).
     """
     if not isinstance(recording, rr.RecordingStream):
         raise TypeError(f"recording must be a rerun.RecordingStream, got {type(recording).__name__}")
@@ -302,4 +347,6 @@ def replay(path: str | Path | bytes | BinaryIO | RecordedRun, recording: rr.Reco
         if rec.k in run.frames:
             logger.log_encoded_frame(rec.k, rec.t, run.frames[rec.k])
     logger.end(summary)
+    if logger.delivery_error is not None:
+        raise RecordingNotDelivered(logger.delivery_error, summary)
     return summary

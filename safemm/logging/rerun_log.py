@@ -365,6 +365,9 @@ class RerunLogger:
         self.frames = bool(frames)
         self.disconnect_on_end = bool(disconnect_on_end)
         self.flush_timeout_s = float(flush_timeout_s)
+        self.delivery_error: str | None = None
+        """Why :meth:`end` could not deliver the whole recording (a full disk, a viewer
+        that never came up), or None."""
         self.draw_world = bool(world)
         self.info: RunInfo | None = None
         self.world = None  # a MujocoWorld once begin() loaded the MJCF
@@ -524,17 +527,22 @@ class RerunLogger:
     # -- 3-D world -----------------------------------------------------------------------------
     def _begin_world(self, info: RunInfo) -> None:
         """Load the MJCF and log its geoms, the sets on the main plane and the view's
-        coordinate system; without an MJCF (or MuJoCo) nothing is drawn in 3-D."""
+        coordinate system; an ODE plant's run (no MJCF) draws its main plane on the ground
+        (:class:`~safemm.logging.rerun_world.PlaneWorld`); a MuJoCo run whose MJCF cannot
+        be loaded draws nothing in 3-D."""
         self.world, self._world_plane = None, None
-        if not self.draw_world or not info.mjcf_path:
+        if not self.draw_world or (not info.mjcf_path and info.plant != "ode"):
             return
-        from safemm.logging.rerun_world import MujocoWorld
+        from safemm.logging.rerun_world import MujocoWorld, PlaneWorld
 
-        try:
-            self.world = MujocoWorld(info.mjcf_path, info.state_names)
-        except (ImportError, ValueError) as exc:
-            warnings.warn(f"rerun: no 3-D view of the MuJoCo world: {exc}", RuntimeWarning, stacklevel=3)
-            return
+        if not info.mjcf_path:  # an ODE plant: the main plane on the ground
+            self.world = PlaneWorld(info.state_names, tuple(info.plane), self._extents[tuple(info.plane)])
+        else:
+            try:
+                self.world = MujocoWorld(info.mjcf_path, info.state_names)
+            except (ImportError, ValueError) as exc:
+                warnings.warn(f"rerun: no 3-D view of the MuJoCo world: {exc}", RuntimeWarning, stacklevel=3)
+                return
         rec = self.rec
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.world.log_geoms(rec)
@@ -698,10 +706,33 @@ class RerunLogger:
             # bounded: a --connect sink whose viewer never came up would block forever
             self.rec.flush(timeout_sec=self.flush_timeout_s)
         except Exception as exc:
+            self.delivery_error = " ".join(str(exc).split()) or type(exc).__name__
             warnings.warn(f"rerun: the recording was not fully delivered ({exc})",
                           RuntimeWarning, stacklevel=2)
         if self.disconnect_on_end:
-            self.rec.disconnect()
+            self._disconnect()
+
+    def _disconnect(self) -> None:
+        """Disconnect the recording's sinks, at most ``flush_timeout_s`` (s): a file sink
+        whose write failed (a full disk) never returns from rerun 0.41's disconnect, so it
+        runs in a daemon thread, and a sink that does not close in time is a delivery
+        error (the run then reports the file as incomplete)."""
+        import threading
+
+        done = threading.Event()
+
+        def close() -> None:
+            try:
+                self.rec.disconnect()
+            finally:
+                done.set()
+
+        threading.Thread(target=close, name="rerun-disconnect", daemon=True).start()
+        if not done.wait(self.flush_timeout_s):
+            self.delivery_error = self.delivery_error or "the recording's sink did not close"
+            # rerun's exit handler would wait on the same sink forever: the process could
+            # not exit. Every recording of this package flushes and closes in its end().
+            rr.unregister_shutdown()
 
     # -- GP ------------------------------------------------------------------------------
     def _begin_gp(self, gp: GPSnapshot) -> None:

@@ -18,6 +18,13 @@ Entity tree::
                                   as in MuJoCo's viewer)
 
 Height fields and SDF geoms have no rerun primitive; they are left out with a warning.
+
+A run without an MJCF (the ODE plants: ``quad_paper``, ``car_paper``, ``boat_ode``, every
+user system) gets a :class:`PlaneWorld` instead: the main plane's two states as the
+world's ``x`` and ``y`` (``z`` up), a ground slab under the plane's extent
+(``world/bodies/ground/boxes``) and the vehicle as a marker (``world/bodies/vehicle/
+ellipsoids``), with the same interface, so the logger draws the sets, the certified
+boxes and the path on it as on a MuJoCo scene.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-__all__ = ["MujocoWorld", "GEOM_KINDS", "HIDDEN_GROUP"]
+__all__ = ["MujocoWorld", "PlaneWorld", "GEOM_KINDS", "HIDDEN_GROUP"]
 
 HIDDEN_GROUP = 3
 """Geoms of this group and above are logged under ``world/hidden`` (MuJoCo's viewer
@@ -241,3 +248,51 @@ class MujocoWorld:
         if ba != bb:
             return None
         return np.array(self.model.body_pos[ba], float), aa, ab
+
+
+class PlaneWorld:
+    """The 3-D view of a run without an MJCF (module docstring): the main plane ``plane``
+    (two state indices) laid on the ground, the vehicle a sphere on it.
+
+    Parameters
+    ----------
+    state_names : sequence of str
+    plane : (int, int)
+        The state components drawn as the world's ``x`` and ``y`` (state units as m).
+    extent : Box
+        The plane's drawn extent (two components): the ground slab's size and the
+        marker's (2 % of the diagonal).
+    """
+
+    def __init__(self, state_names, plane, extent) -> None:
+        self.state_names = tuple(state_names)
+        self.plane = (int(plane[0]), int(plane[1]))
+        lo, hi = np.asarray(extent.lo, float), np.asarray(extent.hi, float)
+        self.lo, self.hi = lo, hi
+        self.radius = 0.02 * float(np.hypot(*(hi - lo)))
+
+    def geom_entities(self) -> dict:
+        """The entities :meth:`log_geoms` and :meth:`log_poses` log."""
+        return {"world/bodies/ground/boxes": (), "world/bodies/vehicle/ellipsoids": ()}
+
+    def log_geoms(self, rec: rr.RecordingStream) -> None:
+        """The ground slab under the plane's extent, once (static)."""
+        c = np.append(0.5 * (self.lo + self.hi), -0.05 * self.radius)
+        half = np.append(0.5 * (self.hi - self.lo), 0.05 * self.radius)
+        rec.log("world/bodies/ground/boxes", rr.Boxes3D(centers=[c], half_sizes=[half],
+                                                        colors=[(235, 235, 235, 255)],
+                                                        fill_mode="solid"), static=True)
+
+    def log_poses(self, rec: rr.RecordingStream, x: np.ndarray) -> None:
+        """The vehicle's marker at the state ``x`` at the recording's current time."""
+        x = np.asarray(x, float)
+        p = [float(x[self.plane[0]]), float(x[self.plane[1]]), self.radius]
+        rec.log("world/bodies/vehicle/ellipsoids",
+                rr.Ellipsoids3D(centers=[p], half_sizes=[[self.radius] * 3],
+                                colors=[(40, 40, 40, 255)], fill_mode="solid"))
+
+    def plane_axes(self, plane) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(origin, axis_a, axis_b)`` of the main plane on the ground; None for another."""
+        if tuple(int(i) for i in plane) != self.plane:
+            return None
+        return np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])

@@ -10,7 +10,11 @@ from scipy.integrate import solve_ivp
 from safemm.plants.base import StepOutcome, check_input, check_state
 from safemm.systems import System
 
-__all__ = ["OdePlant", "measure_unknown"]
+__all__ = ["OdePlant", "measure_unknown", "ODE_POLICY_DT"]
+
+ODE_POLICY_DT = 0.001
+"""Period (s) at which the ODE quadrotor plant samples the safety feedback law (the
+MuJoCo plants sample it every physics step); its certificate accounts for it."""
 
 
 def measure_unknown(system: System, x, u, xdot, a_min: float = 1e-3):

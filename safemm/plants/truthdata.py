@@ -36,7 +36,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["TruthDataError", "truth_from_data", "plant_with_truth", "DATA_KINDS"]
+from safemm.plants.truths import AnchorMean, GridTruth, gp_prior_truth
+
+__all__ = ["TruthDataError", "truth_from_data", "plant_with_truth", "paint_ice", "DATA_KINDS"]
 
 DATA_KINDS = ("grid", "anchors", "gp_prior")
 """Kinds of a truth given as data."""
@@ -123,8 +125,6 @@ def truth_from_data(data: Any, *, q: int, p: int, path: str = "truth_data"):
     TruthDataError
         On an unknown or missing key, a wrong shape or value, naming the key.
     """
-    from safemm.plants.truths import AnchorMean, GridTruth, gp_prior_truth
-
     if not isinstance(data, dict):
         raise TruthDataError(f"{path} must be a table, got {type(data).__name__} {data!r}")
     kind = data.get("kind")
@@ -189,13 +189,11 @@ def truth_from_data(data: Any, *, q: int, p: int, path: str = "truth_data"):
 def plant_with_truth(scn, system, truth):
     """The plant of scenario ``scn`` with ground truth ``truth``: an ODE plant of the
     system with it, the MuJoCo quadrotor in it as its wind, or the MuJoCo car on its road
-    with the patches' friction painted from it
-    (:func:`safemm.campaign.episodes.paint_ice`)."""
-    from safemm.campaign.episodes import paint_ice
-    from safemm.plants import make_plant
+    with the patches' friction painted from it (:func:`paint_ice`)."""
+    from safemm.plants.factory import make_plant
 
     if scn.plant == "ode":
-        from safemm.loop import ODE_POLICY_DT
+        from safemm.plants.ode import ODE_POLICY_DT
 
         kw = {"policy_dt": ODE_POLICY_DT} if system.name == "quadrotor" else {}
         return make_plant("ode", system.name, h=scn.h, truth=truth, system=system, **kw)
@@ -205,3 +203,40 @@ def plant_with_truth(scn, system, truth):
     plant = make_plant("mujoco", "car", h=scn.h, scene=scn.scene, physics_dt=scn.physics_dt)
     paint_ice(plant, truth)
     return plant
+
+
+def paint_ice(plant, truth) -> np.ndarray:
+    """Give a MuJoCo :class:`~safemm.plants.CarPlant`'s road patches the ice map
+    ``truth`` ``(X, Y) -> g``: friction ``mu_dry (1 - g(patch centre))`` (the traction
+    law reads it every physics step, so this changes the physics and the plant's truth
+    together), shaded like ``safemm.plants.icy_road``.
+
+    Returns
+    -------
+    ndarray, shape (nx, ny)
+        The lost share ``g`` of every patch.
+
+    Raises
+    ------
+    ValueError
+        If ``g >= 1`` somewhere (the friction would not be positive), naming the patch.
+    """
+    x0, y0, s, nx, ny = plant.grid
+    xs = x0 + s * (np.arange(nx) + 0.5)
+    ys = y0 + s * (np.arange(ny) + 0.5)
+    centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
+    g = np.asarray(truth(centres), float)[..., 0]
+    if np.max(g) >= 1.0:
+        i, j = np.unravel_index(np.argmax(g), g.shape)
+        raise ValueError(
+            f"ice map gives g = {g[i, j]:.4g} >= 1 at the patch centred ({xs[i]:.3g}, "
+            f"{ys[j]:.3g}): the friction mu_dry (1 - g) would not be positive; clip the truth"
+        )
+    ids = plant.patch_at(centres)
+    m = plant.model
+    m.geom_friction[ids, 0] = plant.mu_dry * (1.0 - g)
+    shade = 0.35 + 0.6 * np.clip(g / 0.25, 0.0, 1.0)
+    m.geom_rgba[ids, 0] = 0.3 + 0.48 * shade
+    m.geom_rgba[ids, 1] = 0.3 + 0.6 * shade
+    m.geom_rgba[ids, 2] = 0.35 + 0.65 * shade
+    return g

@@ -1,0 +1,165 @@
+"""Station steps (:meth:`safemm.hover.StationCertifier.advance`): the quadrotor's return
+sets move with it. With a goal above and no goal plan found, each step the controller holds
+the vehicle by the law of a station nearer the goal whose certified invariant set holds the
+measured state, so every step after the first has a certified return.
+
+Driven on the ODE and the MuJoCo plant with both loggers, under a constant wind (the point
+is the mechanism, not the wind's shape) and ``gp.novelty = 0.2``, so that the GP keeps the
+observations of each new altitude. Checked: the station climbs, every step after the first
+is certified and inside its predicted set, no unsafe entry, positive thrust on every state
+the plant passed through, and the logs read back. The unit tests check what a step
+returns, and that no step is taken when none is certified."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safemm.box import Box
+from safemm.hover import HoverLaw
+from safemm.logging.replay import read_run
+from safemm.loop import _bound_for, build_episode
+from safemm.planner import Planner
+from safemm.scenario import load_scenario
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _fake_run import rrd_verify
+from _logged_run import run_logged
+
+HERE = Path(__file__).resolve().parent
+
+STEPS = 12
+
+
+def _scenario(name: str):
+    s = load_scenario(name)
+    return dataclasses.replace(
+        s, name=f"{name}_station_steps", truth=f"{HERE / '_const_wind.py'}:wind",
+        gp=dataclasses.replace(s.gp, novelty=0.2),
+        safety=dataclasses.replace(s.safety, certify=True, returns="stations"))
+
+
+@pytest.fixture(scope="module", params=["quad_paper", "quad"])
+def run(request, tmp_path_factory):
+    scn = _scenario(request.param)
+    folder = tmp_path_factory.mktemp("station_steps")
+    rrd, mcap = folder / "run.rrd", folder / "run.mcap"
+    real_solve = Planner.solve
+
+    def no_goal(self, x, bound, mode, *a, **kw):
+        # no goal plan (the goal is 10 m up; a plan found early would end the run)
+        res = real_solve(self, x, bound, mode, *a, **kw)
+        if mode == "goal":
+            res = dataclasses.replace(res, feasible=False, status="infeasible",
+                                      violation=max(res.violation, 1.0))
+        return res
+
+    summary, records, laws = run_logged(
+        scn, rrd, mcap, STEPS, [(Planner, "solve", no_goal)],
+        f"test-station-steps-{request.param}")
+    return scn, summary, records, laws, rrd, mcap
+
+
+def test_stations_climb_with_a_certified_return_on_every_step(run):
+    scn, s, recs, laws, _, _ = run
+    assert not s["interrupted"] and "error" not in s
+    assert s["steps"] == len(recs) == STEPS
+    # the start is off its trim (at rest, level): only its own step is uncertified
+    assert s["uncertified_fallback_steps"] <= 1
+    assert all(r.return_certified for r in recs[1:])
+    steps = [r for r in recs if any("station step to" in e for e in r.events)]
+    assert len(steps) >= STEPS // 2
+    assert all(r.mode == "explore" for r in steps)
+    stations = [a.station for a in laws if isinstance(a, HoverLaw)]
+    assert stations[-1][1] > scn.x0[2] + 0.1  # climbed
+    assert recs[-1].x_next[2] > scn.x0[2] + 0.05
+    assert s["unsafe_entries"] == 0 and s["safe"] is True
+    assert all(r.containment_checked for r in recs[1:])
+    assert s["containment"]["violations"] == 0
+    for r, a in zip(recs, laws):
+        assert isinstance(a, HoverLaw)
+        u = a.act(r.plant_path)
+        assert np.all(u[:, 0] > 0), r.k
+        # upright: within the set's roll of the trim
+        assert np.all(np.abs(r.plant_path[:, 4] - a.trim) < a.design.phi_max), r.k
+
+
+def test_station_steps_are_logged(run):
+    _, s, recs, _, rrd, mcap = run
+    rc, out = rrd_verify(rrd)
+    assert rc == 0, out
+    back = read_run(mcap)
+    assert not back.truncated
+    assert len(back.steps) == len(recs)
+    assert int(back.metadata["summary"]["return_certified_steps"]) == s["return_certified_steps"]
+    assert sum(r.mode == "explore" for r, _ in back.steps) == s["modes"]["explore"]
+    assert [r.solver_status for r, _ in back.steps] == [r.solver_status for r in recs]
+
+
+@pytest.fixture(scope="module")
+def hovering():
+    """An episode of ``quad_paper`` under the constant wind, its bound, its certifier, and
+    a state at rest at the trim of its start station."""
+    scn = _scenario("quad_paper")
+    ep = build_episode(scn)
+    ep.plant.close()
+    law = ep.controller.safety
+    return ep, _bound_for(ep), ep.certifier, law.equilibrium
+
+
+def test_a_station_step_holds_the_state_and_nears_the_goal(hovering):
+    ep, bound, cert, x = hovering
+    here = (x[0], x[2])
+    c, why = cert.advance(bound, x, here, ep.planner.goal)
+    assert c is not None, why
+    law = c.controller
+    assert isinstance(law, HoverLaw)
+    assert law.station != here
+    assert law.station[1] > here[1]  # the goal is above
+    # the state lies in the new station's set, and the set's box holds it
+    assert c.final.contains(x)
+    assert np.all(c.lo[0] <= x) and np.all(x <= c.hi[0])
+
+
+def test_no_station_step_when_none_is_certified(hovering):
+    ep, bound, cert, x = hovering
+    here = (x[0], x[2])
+    # a state far off the trim (rolled by 1 rad) lies in no station's set
+    far = x.copy()
+    far[4] += 1.0
+    c, why = cert.advance(bound, far, here, ep.planner.goal, held=False)
+    assert c is None and "no station nearer the goal holds the state" in why
+    # at a goal it already holds, no step is taken
+    inside = Box(np.array([-10.0, -1.0, -10.0, -1.0, -np.pi, -np.pi]),
+                 np.array([10.0, 1.0, 10.0, 1.0, np.pi, np.pi]))
+    c, why = cert.advance(bound, x, here, inside)
+    assert c is None and "goal box already" in why
+    with pytest.raises(ValueError, match="finite state"):
+        cert.advance(bound, np.full(6, np.nan), here, ep.planner.goal)
+
+
+@pytest.mark.parametrize("text, expect", [("0.2", 0.2), ('"none"', None), ("1", 1.0)])
+def test_gp_novelty_is_read_from_the_scenario_file(tmp_path, text, expect):
+    src = (Path(__file__).resolve().parents[1] / "safemm" / "scenarios" / "quad_paper.toml")
+    body = src.read_text().replace('bound = "certified"', f'bound = "certified"\nnovelty = {text}')
+    path = tmp_path / "q.toml"
+    path.write_text(body)
+    assert load_scenario(path).gp.novelty == expect
+    ep = build_episode(load_scenario(path))
+    ep.plant.close()
+    assert ep.gp.novelty == expect
+
+
+def test_gp_novelty_refuses_a_word_it_does_not_know(tmp_path):
+    from safemm.scenario import ScenarioError
+
+    src = (Path(__file__).resolve().parents[1] / "safemm" / "scenarios" / "quad_paper.toml")
+    body = src.read_text().replace('bound = "certified"', 'bound = "certified"\nnovelty = "all"')
+    path = tmp_path / "q.toml"
+    path.write_text(body)
+    with pytest.raises(ScenarioError, match="gp.novelty = 'all'"):
+        load_scenario(path)
