@@ -134,7 +134,7 @@ def cells_table(repeats, rng, quad_truth, car_truth):
             idx = np.stack(np.meshgrid(*([np.arange(per)] * q), indexing="ij"), -1)
             pts = lo[:, None, :] + (hi - lo)[:, None, :] * s[idx.reshape(-1, q)][None]
             ref = GPLearner(**params).fit(z, w)
-            mean, sd = ref._posterior(pts.reshape(-1, q))
+            mean, sd = ref._factor.posterior(pts.reshape(-1, q))
             band_min = (mean - 3.0 * sd).reshape(len(lo), -1, mean.shape[1]).min(1)
             for cells in cells_list:
                 gp = GPLearner(**params, cells=cells).fit(z[:n], w[:n])

@@ -14,7 +14,8 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 from threadpoolctl import threadpool_limits
 
-from safemm.gp import GPLearner, _sparse_table, kernel_metric
+from safemm.gp import GPLearner, kernel_metric
+from safemm.tables import sparse_table as _sparse_table
 
 QUAD = dict(sigma_f=5.0, length_scale=2.0, sigma_n=0.1, domain_lo=-3.0, domain_hi=13.0)
 CAR = dict(sigma_f=0.01, length_scale=1.5, sigma_n=0.001, domain_lo=[-3.0, -7.0],
@@ -88,7 +89,7 @@ def test_predict_matches_numpy_and_sklearn(q, p, ls):
     m1, s1 = sk.predict(z, return_std=True)
     np.testing.assert_allclose(mean, np.reshape(m1, mean.shape), atol=1e-12)
     # the own Cholesky cache behind the envelope and the reference mode
-    m2, s2 = gp._posterior(z)
+    m2, s2 = gp._factor.posterior(z)
     np.testing.assert_allclose(m2, mean, atol=1e-9)
     np.testing.assert_allclose(s2, sd, atol=1e-9)
     # batch shapes (..., q) -> (..., p)
@@ -209,10 +210,10 @@ def check_certified(gp, lo, hi, per_axis, refine, label):
     # tightness on boxes inside the domain: gap <= margin + L d_k(cell diagonal)
     # + L d_k(half the sample spacing's diagonal) (the table reads nodes within a cell of
     # the box; the sampled extreme is within half a sample spacing of the true one)
-    inside = np.all((lo >= gp._dlo) & (hi <= gp._dhi), axis=1)
+    inside = np.all((lo >= gp._grid.dlo) & (hi <= gp._grid.dhi), axis=1)
     gap = np.concatenate([(mn - wl)[inside], (wh - mx)[inside]])
     lip = gp.rkhs_norm_ + gp.beta
-    cell = (gp._dhi - gp._dlo) / gp._cells
+    cell = (gp._grid.dhi - gp._grid.dlo) / gp._grid.cells
     d_cell = kernel_metric(np.linalg.norm(cell / gp.length_scale_), gp.sigma_f_)
     d_samp = kernel_metric(np.linalg.norm(0.5 * step[inside] / gp.length_scale_, axis=1),
                            gp.sigma_f_)
@@ -328,10 +329,11 @@ def test_update_matches_refit_and_shrinks_bounds_near_new_data(params):
     gp.update(Z[8:], W[8:])  # several at once
     ref = GPLearner(**params, novelty=None).fit(np.vstack([Z[:8], z_new, Z[8:]]),
                                   np.vstack([W[:8], [[0.05]], W[8:]]))
-    np.testing.assert_allclose(gp._hlo, ref._hlo, atol=1e-9)  # what the tables are built on
-    np.testing.assert_allclose(gp._hhi, ref._hhi, atol=1e-9)
-    np.testing.assert_allclose(gp._tmin, ref._tmin, atol=1e-9)
-    np.testing.assert_allclose(gp._tmax, ref._tmax, atol=1e-9)
+    # what the tables are built on
+    np.testing.assert_allclose(gp._envelope.hlo, ref._envelope.hlo, atol=1e-9)
+    np.testing.assert_allclose(gp._envelope.hhi, ref._envelope.hhi, atol=1e-9)
+    np.testing.assert_allclose(gp._envelope.tmin, ref._envelope.tmin, atol=1e-9)
+    np.testing.assert_allclose(gp._envelope.tmax, ref._envelope.tmax, atol=1e-9)
     np.testing.assert_allclose(gp.rkhs_norm_, ref.rkhs_norm_, rtol=1e-9)
     lo, hi = random_boxes(rng, 200, params["domain_lo"], params["domain_hi"])
     for a, b in zip(gp.box_bounds(lo, hi), ref.box_bounds(lo, hi)):
@@ -355,7 +357,7 @@ def test_fit_hyperparameters_changes_kernel_and_stays_sound():
     gp.update([4.0], [0.3])
     m, _ = gp.predict(Z)
     np.testing.assert_allclose(m[:, 0], gp.gpr_.predict(Z), atol=1e-12)
-    np.testing.assert_allclose(gp._posterior(Z)[0], m, atol=1e-9)
+    np.testing.assert_allclose(gp._factor.posterior(Z)[0], m, atol=1e-9)
     lo, hi = random_boxes(rng, 300, -3.0, 13.0)
     check_certified(gp, lo, hi, 100, 11, "fitted-hyper")
 
@@ -467,8 +469,8 @@ def assert_matches_refit(gp, rng, tol=1e-9):
     args = {k: getattr(gp, k) for k in inspect.signature(GPLearner).parameters}
     fresh = GPLearner(**args).fit(np.array(gp.Z_), np.array(gp.W_))
     np.testing.assert_allclose(gp.rkhs_norm_, fresh.rkhs_norm_, rtol=1e-8)
-    np.testing.assert_allclose(gp._hlo, fresh._hlo, rtol=0, atol=tol)
-    np.testing.assert_allclose(gp._hhi, fresh._hhi, rtol=0, atol=tol)
+    np.testing.assert_allclose(gp._envelope.hlo, fresh._envelope.hlo, rtol=0, atol=tol)
+    np.testing.assert_allclose(gp._envelope.hhi, fresh._envelope.hhi, rtol=0, atol=tol)
     np.testing.assert_allclose(gp.margin_, fresh.margin_, rtol=1e-8)
 
 
@@ -603,14 +605,14 @@ def test_certified_query_is_the_interpolant_extreme():
     for b in range(len(lo)):
         pts = np.concatenate([[lo[b, 0], hi[b, 0]],
                               nodes[(nodes > lo[b, 0]) & (nodes < hi[b, 0])]])
-        il = np.stack([np.interp(pts, nodes, gp._hlo[:, o]) for o in range(2)], -1)
-        ih = np.stack([np.interp(pts, nodes, gp._hhi[:, o]) for o in range(2)], -1)
+        il = np.stack([np.interp(pts, nodes, gp._envelope.hlo[:, o]) for o in range(2)], -1)
+        ih = np.stack([np.interp(pts, nodes, gp._envelope.hhi[:, o]) for o in range(2)], -1)
         np.testing.assert_allclose(wl[b], il.min(0) - gp.margin_, rtol=0, atol=1e-12)
         np.testing.assert_allclose(wh[b], ih.max(0) + gp.margin_, rtol=0, atol=1e-12)
     gp2 = GPLearner(**CAR).fit(*smooth_data(rng, 40, CAR["domain_lo"], CAR["domain_hi"], 0.1))
     shape = gp2.grid_shape_
     ax = [np.linspace(CAR["domain_lo"][a], CAR["domain_hi"][a], shape[a]) for a in range(2)]
-    hl = gp2._hlo[:, 0].reshape(shape)
+    hl = gp2._envelope.hlo[:, 0].reshape(shape)
     lo, hi = random_boxes(rng, 200, CAR["domain_lo"], CAR["domain_hi"])
     lo = np.clip(lo, CAR["domain_lo"], CAR["domain_hi"])
     hi = np.clip(hi, CAR["domain_lo"], CAR["domain_hi"])
