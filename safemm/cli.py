@@ -650,7 +650,9 @@ def summary_line(summary: dict) -> str:
                     "band assumption failed)" if band and first is not None else ""))
     cert = summary.get("return_certified_steps")
     if cert is not None:
-        parts.append(f"return certified on {cert} steps")
+        parts.append(f"return certified on {cert} steps"
+                     + (" ([safety] certify = false: no return is proved)"
+                        if summary.get("certify") is False else ""))
     cont = summary.get("containment")
     if isinstance(cont, dict):
         parts.append(f"containment {cont.get('violations', '?')} violations of {cont.get('checked', '?')} checked")

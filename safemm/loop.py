@@ -753,12 +753,16 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
 def _start_refusal(ep: Episode) -> str | None:
     """When no return is certified from the start: the one line (:func:`safemm.reasons.
     start_line`) printed on stderr and logged as an event of the first step."""
-    why = getattr(ep.certifier, "start_reason", None)
-    if why is None:
-        return None
-    from safemm.reasons import start_line
+    from safemm.reasons import CERTIFY_OFF, start_line
 
-    line = start_line(ep.info.x0, why)
+    if ep.certifier is None:
+        # asked for: not a refusal, but a run that proves no return says so at the start
+        line = CERTIFY_OFF
+    else:
+        why = getattr(ep.certifier, "start_reason", None)
+        if why is None:
+            return None
+        line = start_line(ep.info.x0, why)
     sys.stderr.write(f"safemm: {line}\n")
     return line
 
@@ -979,6 +983,8 @@ def _summary(ep: Episode, records: list[_Tally], *, reached: bool, interrupted: 
         # dropped (SafeController.void)
         "first_band_violation_step": next((r.k for r in records if r.band_violation), None),
         "return_certified_steps": sum(bool(r.return_certified) for r in records),
+        # [safety] certify: whether explore plans' returns are proved at all
+        "certify": ep.certifier is not None,
         # Assumption 1 taken on trust: fallback steps with no certified return in force
         "uncertified_fallback_steps": sum(r.mode == "fallback" and not r.return_certified
                                           for r in records),

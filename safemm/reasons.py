@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["kind", "hint", "start_line", "fallback_kind", "HINTS"]
+__all__ = ["kind", "hint", "start_line", "fallback_kind", "HINTS", "CERTIFY_OFF"]
 
 HINTS = (
     ("no forward-invariant box",
@@ -42,6 +42,11 @@ def hint(reason: str) -> str:
         if frag in reason:
             return text
     return "see docs/scenario_schema.md, [safety]"
+
+
+CERTIFY_OFF = ("[safety] certify = false: no explore plan's return is proved; a fallback "
+               "step trusts the paper's Assumption 1 (docs/limitations.md)")
+"""The line a run with ``[safety] certify = false`` prints (and logs) at its start."""
 
 
 def start_line(x0, reason: str) -> str:

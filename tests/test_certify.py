@@ -320,11 +320,13 @@ class _HoldStation:
         return np.array([self.law(list(np.asarray(x, float)), NUMPY_OPS)[0]])
 
 
-def test_a_declared_system_with_its_own_law_is_certified_and_holds():
+@pytest.mark.parametrize("count", [60, pytest.param(200, marks=pytest.mark.slow)])
+def test_a_declared_system_with_its_own_law_is_certified_and_holds(count):
     """The certificate is not the quadrotor's: a system declared with casadi and a law
     written against the ``ops`` protocol (:mod:`safemm.safety`) get a certified return
-    whose boxes hold 200 Monte Carlo trajectories (bang-bang force inside the band, DOP853
-    on a fine grid), and a box that reaches an unsafe one is refused."""
+    whose boxes hold ``count`` Monte Carlo trajectories (bang-bang force inside the band,
+    8 of them from corners of the start box, DOP853 with ``max_step = 0.01``: about 0.5 s
+    each), and a box that reaches an unsafe one is refused."""
     declare = pytest.importorskip("safemm.declare").declare
     system = declare(
         "cart", states={"p": "m", "v": "m/s"}, inputs={"a": "m/s^2"},
@@ -339,12 +341,12 @@ def test_a_declared_system_with_its_own_law_is_certified_and_holds():
     assert cert, cert.reason
     assert not intersects_any(cert.enc_lo, cert.enc_hi, (wall,)).any()
     rng = np.random.default_rng(5)
-    x0 = start.lo + rng.uniform(size=(200, 2)) * (start.hi - start.lo)
+    x0 = start.lo + rng.uniform(size=(count, 2)) * (start.hi - start.lo)
     x0[:8] = np.where(rng.uniform(size=(8, 2)) < 0.5, start.lo, start.hi)
-    period = rng.uniform(0.1, 1.0, size=200)
+    period = rng.uniform(0.1, 1.0, size=count)
     t_end = float(cert.t[-1]) + 3.0
     grid = np.linspace(0.0, t_end, 1201)
-    for j in range(200):
+    for j in range(count):
         def rhs(t, x, j=j):
             c = 0.35 if np.floor(t / period[j]) % 2 == 0 else 0.25
             return [x[1], law(x)[0] + c]

@@ -112,7 +112,11 @@ def _assert_same(a, b):
 # ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("make", [declare_car, declare_quadrotor, drag_boat_natural, ieee_system])
+# the boat's and the IEEE system's slopes compile a module of their own (25 s and 45 s on
+# a cold cache): kept for -m slow; the car's and the quadrotor's run by default
+@pytest.mark.parametrize("make", [declare_car, declare_quadrotor,
+                                  pytest.param(drag_boat_natural, marks=pytest.mark.slow),
+                                  pytest.param(ieee_system, marks=pytest.mark.slow)])
 def test_generated_slopes_are_the_numpy_inclusion(make):
     """Both corners on 10^4 random boxes (inputs across U, unknowns' boxes of every
     width) and on point boxes (the middle of the inclusion, as ``d`` returns)."""

@@ -23,7 +23,10 @@ def _run(name, seed):
 
 # quad_shelves no longer takes the fallback branch in seeds 0-4 since the loop wraps the
 # roll (safemm.loop.wrap_state); test_five_seeds_are_safe still runs it
-@pytest.mark.parametrize("name", ["car_corridor", "car_staggered", "quad_windy"])
+# quad_windy (52 s) runs with -m slow; the quadrotor's fallback is driven by default in
+# tests/test_fallback_mujoco.py and tests/test_hover_loop.py
+@pytest.mark.parametrize("name", ["car_corridor", "car_staggered",
+                                  pytest.param("quad_windy", marks=pytest.mark.slow)])
 def test_fallback_runs_are_safe(name):
     """The first of planner seeds 0-4 whose run takes the fallback branch
     (``benchmarks/eval_scenarios.py`` counts them) is safe, with no containment miss; so

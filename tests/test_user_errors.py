@@ -208,3 +208,21 @@ def test_a_run_with_no_certified_return_from_its_start_says_why_in_one_line(caps
     assert any("no return is certified from the start" in e for e in events[0])
     assert s["uncertified_fallback_steps"] == 2
     assert sum(s["uncertified_fallback_reasons"].values()) == 2
+
+
+def test_a_run_with_certify_false_says_so_at_the_start_and_in_the_summary(capsys):
+    """``quad_paper`` proves no return (``[safety] certify = false``): one stderr line and
+    an event of the first step at the start, ``certify`` false in the summary and on the
+    return line of the one-line summary."""
+    from safemm.loop import run_scenario
+    from safemm.reasons import CERTIFY_OFF
+
+    scn = load_scenario("quad_paper")
+    assert scn.safety.certify is False
+    events = []
+    s = run_scenario(scn, steps=1, progress=False, on_step=lambda r: events.append(r.events))
+    err = capsys.readouterr().err
+    assert [ln for ln in err.splitlines() if CERTIFY_OFF in ln] == [f"safemm: {CERTIFY_OFF}"]
+    assert CERTIFY_OFF in events[0]
+    assert s["certify"] is False
+    assert "([safety] certify = false: no return is proved)" in summary_line(s)
