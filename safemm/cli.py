@@ -639,6 +639,11 @@ def summary_line(summary: dict) -> str:
             every = "fell back on every step with no certified return, " if (
                 uncertified == steps) else ""
             parts.append(f"{every}why: {top} ({why[top]} steps)")
+    why_all = summary.get("fallback_reasons") or {}
+    if fallback and fallback == steps and not uncertified and why_all:
+        # certified on every step, but never anything else: say why it never explored
+        top = max(why_all, key=why_all.get)
+        parts.append(f"fell back on every step, why: {top} ({why_all[top]} steps)")
     outside = summary.get("outside_safe_steps")
     if outside and uncertified:
         parts.append(f"ended outside the safe box on {outside} steps")

@@ -726,7 +726,8 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
                     bound = _bound_for(ep)
                     revision = gp.revision_
                 rec = dataclasses.replace(rec, bound_time_s=time.perf_counter() - t_bound)
-                records.append(_Tally.of(rec, _fallback_reason(ep, rec, dec, seen)))
+                records.append(_Tally.of(rec, _fallback_reason(ep, rec, dec, seen),
+                                         _fallback_why(ep, rec, dec, seen)))
                 for lg in loggers:
                     lg.log_step(rec, snap)
                 if on_step is not None:
@@ -778,6 +779,21 @@ def _fallback_reason(ep: Episode, rec: StepRecord, dec: Decision, seen: dict) ->
     from safemm.reasons import fallback_kind
 
     now = ep.certifier.reasons
+    counts = {k: v - seen.get(k, 0) for k, v in now.items() if v > seen.get(k, 0)}
+    return fallback_kind(dec, counts, getattr(ep.certifier, "start_reason", None))
+
+
+def _fallback_why(ep: Episode, rec: StepRecord, dec: Decision, seen: dict) -> str | None:
+    """Why a step fell back at all, certified return or not (None on other steps): the
+    explore solve's status and the certifier's reasons, as :func:`_fallback_reason`
+    gives them for the uncertified ones."""
+    if rec.mode != "fallback":
+        return None
+    if dec.voided is not None:
+        return dec.voided
+    from safemm.reasons import fallback_kind
+
+    now = getattr(ep.certifier, "reasons", {})
     counts = {k: v - seen.get(k, 0) for k, v in now.items() if v > seen.get(k, 0)}
     return fallback_kind(dec, counts, getattr(ep.certifier, "start_reason", None))
 
@@ -946,13 +962,16 @@ class _Tally:
     x_next: np.ndarray
     fallback_reason: str | None = None
     """Why a fallback step had no certified return (:func:`_fallback_reason`)."""
+    fallback_why: str | None = None
+    """Why a step fell back (:func:`_fallback_why`)."""
 
     @classmethod
-    def of(cls, rec: StepRecord, fallback_reason: str | None = None) -> _Tally:
+    def of(cls, rec: StepRecord, fallback_reason: str | None = None,
+           fallback_why: str | None = None) -> _Tally:
         return cls(rec.k, rec.mode, rec.solver_status, rec.solve_time_s, rec.bound_time_s,
                    rec.unsafe_hit, rec.band_violation, rec.return_certified,
                    rec.containment_checked, rec.contained, np.array(rec.x_next, float),
-                   fallback_reason)
+                   fallback_reason, fallback_why)
 
 
 def _count(values) -> dict:
@@ -990,6 +1009,8 @@ def _summary(ep: Episode, records: list[_Tally], *, reached: bool, interrupted: 
                                           for r in records),
         # why, counted by kind (safemm.reasons)
         "uncertified_fallback_reasons": _count(r.fallback_reason for r in records),
+        # why every fallback step fell back (certified return or not), counted by kind
+        "fallback_reasons": _count(r.fallback_why for r in records),
         # steps ending outside the safe box X_s (a certified return may leave it; an
         # uncertified one leaving it is the safety net failing to hold)
         "outside_safe_steps": sum(not ep.info.safe.contains(r.x_next) for r in records),

@@ -226,3 +226,31 @@ def test_a_run_with_certify_false_says_so_at_the_start_and_in_the_summary(capsys
     assert CERTIFY_OFF in events[0]
     assert s["certify"] is False
     assert "([safety] certify = false: no return is proved)" in summary_line(s)
+
+
+def test_a_run_that_falls_back_on_every_certified_step_says_why():
+    """A boat whose GP prior is too rough to plan with (``length_scale`` 0.3 m, ``sigma_f``
+    1) holds its station on every step, each with a certified return: the summary counts
+    why it fell back and the one-line summary says that it did so on every step."""
+    import dataclasses
+
+    from safemm.loop import run_scenario
+
+    scn = load_scenario("boat_ode")
+    scn = dataclasses.replace(scn, gp=dataclasses.replace(scn.gp, sigma_f=1.0,
+                                                          length_scale=0.3))
+    s = run_scenario(scn, steps=2, progress=False)
+    assert s["modes"]["fallback"] == s["steps"] == 2, s
+    assert s["uncertified_fallback_steps"] == 0 and s["return_certified_steps"] == 2, s
+    assert sum(s["fallback_reasons"].values()) == 2, s
+    line = summary_line(s)
+    top = next(iter(s["fallback_reasons"]))
+    assert f"fell back on every step, why: {top} (2 steps)" in line, line
+
+
+def test_the_every_step_line_is_not_claimed_when_some_steps_explored():
+    s = {"scenario": "x", "plant": "ode", "steps": 3, "reached_goal": False, "safe": True,
+         "unsafe_entries": 0, "modes": {"goal": 0, "explore": 1, "fallback": 2},
+         "fallback_steps": 2, "uncertified_fallback_steps": 0,
+         "fallback_reasons": {"no explore plan stays within the sets (infeasible)": 2}}
+    assert "every step" not in summary_line(s)
