@@ -752,8 +752,9 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
 
 
 def _start_refusal(ep: Episode) -> str | None:
-    """When no return is certified from the start: the one line (:func:`safemm.reasons.
-    start_line`) printed on stderr and logged as an event of the first step."""
+    """When no return is certified from the start (:func:`safemm.reasons.start_line`), or
+    none is ever proved (``[safety] certify = false``, :data:`safemm.reasons.CERTIFY_OFF`):
+    the one line printed on stderr and logged as an event of the first step."""
     from safemm.reasons import CERTIFY_OFF, start_line
 
     if ep.certifier is None:
@@ -774,13 +775,7 @@ def _fallback_reason(ep: Episode, rec: StepRecord, dec: Decision, seen: dict) ->
         return None
     if ep.certifier is None:
         return "[safety] certify = false: no return is certified"
-    if dec.voided is not None:
-        return dec.voided
-    from safemm.reasons import fallback_kind
-
-    now = ep.certifier.reasons
-    counts = {k: v - seen.get(k, 0) for k, v in now.items() if v > seen.get(k, 0)}
-    return fallback_kind(dec, counts, getattr(ep.certifier, "start_reason", None))
+    return _fallback_why(ep, rec, dec, seen)
 
 
 def _fallback_why(ep: Episode, rec: StepRecord, dec: Decision, seen: dict) -> str | None:
