@@ -1,5 +1,12 @@
 """Shared fixtures."""
 
+import os
+
+# MuJoCo picks its GL backend at its first import: offscreen EGL for every test, whichever
+# module imports mujoco first (the package sets the same default, but only when it is
+# imported before mujoco)
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import pytest
 import rerun as rr
 
