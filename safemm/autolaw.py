@@ -268,18 +268,11 @@ class ModalAutoLaw(AutoLaw):
         to the state scale. There the linearisation is block diagonal with blocks ``[l]``
         and ``[[s, w], [-w, s]]`` whose Metzler parts are Hurwitz when ``|w| < |s|``
         (module docstring, step 5), so the box embedding contracts near ``x_e``."""
+        from safemm.certify import real_eigenbasis
+
         lam, vec = np.linalg.eig(self.A - self.B @ self.K)
-        cols, k, order = [], 0, np.argsort(lam.real + 1e-9 * lam.imag)
-        while len(cols) < len(lam):
-            i = order[k]
-            if abs(lam[i].imag) > 1e-9:
-                cols += [vec[:, i].real, vec[:, i].imag]
-                k += 2
-            else:
-                cols.append(vec[:, i].real)
-                k += 1
         sc = np.asarray(self.state_scale or np.ones(len(lam)), float)
-        v = np.stack(cols[:len(lam)], axis=1)
+        v = real_eigenbasis(lam, vec)
         v = v / np.max(np.abs(v) / sc[:, None], axis=0)
         return np.linalg.inv(v)
 

@@ -50,7 +50,7 @@ from safemm.box import Box, as_vector
 from safemm.interval import DUAL_OPS, NUMPY_OPS, affine_variables, imul, variables
 from safemm.reach import DisturbanceBound, intersects_any
 
-__all__ = ["ReturnCertificate", "ReturnCertifier", "certify_return"]
+__all__ = ["ReturnCertificate", "ReturnCertifier", "certify_return", "real_eigenbasis"]
 
 _COORDINATES: dict = {}
 """Coordinates found by :meth:`ReturnCertifier._setup_law`, by linearisation (the search
@@ -114,6 +114,23 @@ class ReturnCertificate:
                 raise ValueError("the certificate holds no box after its last node")
             return self.final.lo, self.final.hi
         return self.enc_lo[k - 1], self.enc_hi[k - 1]
+
+
+def real_eigenbasis(lam, vec) -> np.ndarray:
+    """A real basis from an eigendecomposition (``np.linalg.eig``: eigenvalues ``lam``,
+    eigenvectors ``vec`` in columns), ``(n, n)``: the real eigenvectors, and the real and
+    imaginary parts of each complex pair, ordered by the eigenvalues' real parts."""
+    n = len(lam)
+    cols, k, order = [], 0, np.argsort(lam.real + 1e-9 * lam.imag)
+    while len(cols) < n:
+        i = order[k]
+        if abs(lam[i].imag) > 1e-9:
+            cols += [vec[:, i].real, vec[:, i].imag]
+            k += 2
+        else:
+            cols.append(vec[:, i].real)
+            k += 1
+    return np.stack(cols[:n], axis=1)
 
 
 def _box_inward(m, d, r) -> bool:
@@ -262,17 +279,7 @@ class ReturnCertifier:
                 "the safety law's linearised closed loop is not stable: eigenvalues "
                 f"{np.round(lam, 3).tolist()}"
             )
-        # a real basis: real eigenvectors, and real and imaginary parts of complex pairs
-        cols, k, order = [], 0, np.argsort(lam.real + 1e-9 * lam.imag)
-        while len(cols) < n:
-            i = order[k]
-            if abs(lam[i].imag) > 1e-9:
-                cols += [vec[:, i].real, vec[:, i].imag]
-                k += 2
-            else:
-                cols.append(vec[:, i].real)
-                k += 1
-        vec = np.stack(cols[:n], axis=1)
+        vec = real_eigenbasis(lam, vec)
         key = (type(self.safety).__name__, self.coordinates, np.round(a, 6).tobytes(),
                np.round(jw, 6).tobytes(), sc.tobytes())
         t = _COORDINATES.get(key)
