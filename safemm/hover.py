@@ -362,6 +362,10 @@ class StationCertifier:
     step_radii : sequence of float
         Distances of the stations a station step tries (m, :meth:`advance`), largest
         first.
+    climb : ClimbDesign or None
+        With a :class:`~safemm.climb.ClimbDesign`, the station moves at speed
+        (:meth:`climb`, :mod:`safemm.climb`) before station steps are tried; None: station
+        steps only.
     """
 
     kind = "station"
@@ -370,7 +374,7 @@ class StationCertifier:
                  design: HoverDesign | None = None, betas=(0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6),
                  g_splits=(4.5, 5.25, 6.0, 7.0, 9.0, 11.0), residual=None,
                  step_radii=(2.0, 1.4, 1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12, 0.08, 0.05, 0.035,
-                             0.025, 0.015, 0.01)) -> None:
+                             0.025, 0.015, 0.01), climb=None) -> None:
         import time
 
         self.system = system
@@ -403,6 +407,7 @@ class StationCertifier:
             self.levels.append(lv)
         self._verts = np.array(np.meshgrid(*[[0, 1]] * 6, indexing="ij")).reshape(6, -1).T
         # the station steps tried by :meth:`advance` (m), largest first
+        self.climb_design = climb
         self.step_radii = tuple(float(r) for r in step_radii)
         if not self.step_radii or not all(np.isfinite(r) and r > 0 for r in self.step_radii):
             raise ValueError(f"step_radii must be positive numbers, got {step_radii!r}")
@@ -554,6 +559,15 @@ class StationCertifier:
 
         k = kind(why)
         self.reasons[k] = self.reasons.get(k, 0) + 1
+
+    def climb(self, bound, x, p, v, goal: Box, h: float) -> tuple[ReturnCertificate | None, str]:
+        """A climb from the reference ``(p, v)`` at the measured state ``x``
+        (:func:`safemm.climb.climb`, with :attr:`climb_design`), or ``(None, reason)``."""
+        from safemm.climb import climb
+
+        if self.climb_design is None:
+            return None, "climbing is off"
+        return climb(self, bound, x, p, v, goal, h, self.climb_design)
 
     def advance(self, bound, x, station, goal: Box, *, held: bool = True
                 ) -> tuple[ReturnCertificate | None, str]:

@@ -90,6 +90,8 @@ class SafeController:
         # and why it was dropped
         self._held_law = None
         self.voided: str | None = None
+        # steps the law of the certificate in force (or held) has been applied
+        self._law_steps = 0
 
     def void(self, why: str) -> None:
         """Drop every guarantee computed under the band in force: the certificate of the
@@ -142,7 +144,8 @@ class SafeController:
                     )
                     self._best["explore"] = res.inputs
                 else:
-                    events.append(f"station step to {res.certificate.controller.station_text}")
+                    text = res.certificate.controller.station_text
+                    events.append(text if text.startswith("climb") else f"station step to {text}")
                 tried.append(res)
                 if res.feasible:
                     # line 9 (a station step's plan has no actions: its law from now on)
@@ -151,6 +154,7 @@ class SafeController:
                     self.certificate = (res.certificate if res.certificate is not None
                                         else self.terminal_certificate)
                     self._since_end = 0
+                    self._law_steps = 0
                     self._held_law, self.voided = None, None
                 else:
                     self.plan = self.plan[1:] + [SAFETY]  # line 11
@@ -171,6 +175,12 @@ class SafeController:
         if first is SAFETY:
             self._since_end += 1
             offset = self._since_end * self.planner.h
+            if hasattr(law, "clocked"):
+                # a law tracking a reference (safemm.climb): its time runs from its
+                # certificate's start, whatever void() dropped since
+                t_law = self._law_steps * self.planner.h
+                action, law = law.clocked(t_law), law.at(t_law)
+            self._law_steps += 1
         if first is SAFETY and getattr(law, "hold", "step") == "step":
             action = law(x)
         return Decision(mode, action, list(self.plan), result, tuple(tried),
@@ -189,7 +199,19 @@ class SafeController:
         here = getattr(law, "station", None)
         if here is None:
             here = (float(x[0]), float(x[2]))
-        cert, _ = advance(bound, x, here, self.planner.goal, held=self.certificate is not None)
+        cert = None
+        if getattr(self.planner.certifier, "climb_design", None) is not None:
+            if hasattr(law, "reference"):
+                p, v = law.reference(self._law_steps * self.planner.h)
+            elif self.certificate is not None:
+                p, v = np.asarray(here, float), np.zeros(2)
+            else:
+                p, v = np.array([x[0], x[2]], float), np.zeros(2)
+            cert, _ = self.planner.certifier.climb(bound, x, p, v, self.planner.goal,
+                                                   self.planner.h)
+        if cert is None:
+            cert, _ = advance(bound, x, here, self.planner.goal,
+                              held=self.certificate is not None)
         if cert is None:
             return None
         m = self.planner.input_box.lo.shape[0]
@@ -398,10 +420,12 @@ def _certification(scn, system, safety, gp, domain, planner):
     lo[gi], hi[gi] = domain.lo, domain.hi
     region = Box(lo, hi)
     if _stations(scn, system):
+        from safemm.climb import ClimbDesign
         from safemm.hover import StationCertifier
 
         certifier = StationCertifier(system, scn.input_box, scn.unsafe, region,
-                                     design=safety.design, residual=_residual(scn))
+                                     design=safety.design, residual=_residual(scn),
+                                     climb=ClimbDesign() if cfg.climb else None)
     else:
         certifier = ReturnCertifier(system, safety, scn.unsafe, scn.safe,
                                     residual=_residual(scn), tau=cfg.tau, t_max=cfg.t_max)

@@ -625,6 +625,10 @@ class SafetyConfig:
     set of the hover law at its end), ``"tube"``, a certified return tube into the
     invariant box of the one safety controller (:mod:`safemm.certify`), or ``"auto"``:
     stations for the quadrotor's built-in controller, tubes otherwise."""
+    climb: bool = True
+    """With moving stations (``returns``): the station moves at speed, the hover law
+    tracking a reference that accelerates, brakes and holds, each leg certified
+    (:mod:`safemm.climb`); false: station steps only (a hover at every step)."""
     controller: str | None = None
     """The safety controller, ``"path/to/file.py:attr"`` (relative to the scenario file)
     or ``"module:attr"``: a controller object (it has a ``hold`` attribute) or a factory
@@ -633,8 +637,9 @@ class SafetyConfig:
     (:mod:`safemm.autolaw`, at ``target``). None: the system's built-in controller."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.certify, bool) or not isinstance(self.library, bool):
-            raise ScenarioTypeError("safety.certify and safety.library must be true or false")
+        if not all(isinstance(v, bool) for v in (self.certify, self.library, self.climb)):
+            raise ScenarioTypeError(
+                "safety.certify, safety.library and safety.climb must be true or false")
         if self.target is not None:
             t = _vector(self.target, "safety.target")
             if not len(t):
@@ -1201,7 +1206,7 @@ _GP_OPTIONAL = ("beta", "bound", "cells", "novelty")
 _COST_REQUIRED = ("explore",)
 _COST_OPTIONAL = ("goal_dims", "explore_dims", "alpha", "altitude_index", "distance")
 _SAFETY_OPTIONAL = ("certify", "returns", "target", "margin", "tau", "t_max", "top", "library",
-                    "controller")
+                    "climb", "controller")
 _PLANNER_OPTIONAL = (
     "candidates", "iterations", "elite", "integrator", "residual", "polish_candidates",
     "polish_iterations",

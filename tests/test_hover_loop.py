@@ -57,8 +57,10 @@ def run(request, tmp_path_factory):
 
     summary, records, laws = run_logged(
         scn, rrd, mcap, STEPS, [(Planner, "solve", refuse),
-         # no station step either (tests/test_station_steps.py drives those): the fallback
-         (StationCertifier, "advance", lambda self, *a, **kw: (None, "refused"))],
+         # no station step or climb either (tests/test_station_steps.py drives those): the
+         # fallback
+         (StationCertifier, "advance", lambda self, *a, **kw: (None, "refused")),
+         (StationCertifier, "climb", lambda self, *a, **kw: (None, "refused"))],
         f"test-hover-loop-{request.param}")
     return scn, summary, records, laws, rrd, mcap
 

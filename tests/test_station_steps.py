@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from safemm.box import Box
-from safemm.hover import HoverLaw
+from safemm.hover import HoverLaw, StationCertifier
 from safemm.logging.replay import read_run
 from safemm.loop import _bound_for, build_episode
 from safemm.planner import Planner
@@ -35,17 +35,16 @@ HERE = Path(__file__).resolve().parent
 STEPS = 12
 
 
-def _scenario(name: str):
+def _scenario(name: str, climb: bool = False):
     s = load_scenario(name)
     return dataclasses.replace(
         s, name=f"{name}_station_steps", truth=f"{HERE / '_const_wind.py'}:wind",
         gp=dataclasses.replace(s.gp, novelty=0.2),
-        safety=dataclasses.replace(s.safety, certify=True, returns="stations"))
+        safety=dataclasses.replace(s.safety, certify=True, returns="stations", climb=climb))
 
 
-@pytest.fixture(scope="module", params=["quad_paper", "quad"])
-def run(request, tmp_path_factory):
-    scn = _scenario(request.param)
+def _logged(name, climb, tmp_path_factory, extra=()):
+    scn = _scenario(name, climb)
     folder = tmp_path_factory.mktemp("station_steps")
     rrd, mcap = folder / "run.rrd", folder / "run.mcap"
     real_solve = Planner.solve
@@ -59,9 +58,63 @@ def run(request, tmp_path_factory):
         return res
 
     summary, records, laws = run_logged(
-        scn, rrd, mcap, STEPS, [(Planner, "solve", no_goal)],
-        f"test-station-steps-{request.param}")
+        scn, rrd, mcap, STEPS, [(Planner, "solve", no_goal), *extra],
+        f"test-station-steps-{name}-{'climb' if climb else 'hover'}")
     return scn, summary, records, laws, rrd, mcap
+
+
+@pytest.fixture(scope="module", params=["quad_paper", "quad"])
+def run(request, tmp_path_factory):
+    return _logged(request.param, False, tmp_path_factory)
+
+
+@pytest.fixture(scope="module", params=["quad_paper", "quad"])
+def climbing(request, tmp_path_factory):
+    return _logged(request.param, True, tmp_path_factory)
+
+
+CLIMBS = 7
+
+
+@pytest.fixture(scope="module", params=["quad_paper", "quad"])
+def braking(request, tmp_path_factory):
+    """Climbs certified for the first ``CLIMBS`` steps, then refused (and station steps
+    too, and the explore MPC): the certificate in force goes on, braking and holding."""
+    real = StationCertifier.climb
+    calls = {"n": 0}
+
+    def climb(self, *a, **kw):
+        calls["n"] += 1
+        return real(self, *a, **kw) if calls["n"] <= CLIMBS else (None, "refused")
+
+    def refuse(self, *a, **kw):
+        return None, "refused"
+
+    return _logged(request.param, True, tmp_path_factory,
+                   [(StationCertifier, "climb", climb), (StationCertifier, "advance", refuse)])
+
+
+def test_a_refused_climb_falls_back_on_the_certified_brake_and_hold(braking):
+    """Algorithm 1's fallback through a climb: once no new climb is certified, the law of
+    the certificate in force goes on (its braking leg, then its hold), every step
+    certified and inside its predicted set, and the vehicle comes to rest."""
+    scn, s, recs, laws, _, _ = braking
+    assert not s["interrupted"] and "error" not in s
+    assert s["steps"] == len(recs) == STEPS
+    modes = [r.mode for r in recs]
+    tail = len(modes) - max(k for k, m in enumerate(modes) if m == "explore") - 1
+    assert tail >= STEPS - CLIMBS - 1
+    assert all(r.return_certified for r in recs[1:])
+    assert all(r.containment_checked for r in recs[1:])
+    assert s["containment"]["violations"] == 0
+    assert s["unsafe_entries"] == 0 and s["safe"] is True
+    tracking = [a for a in laws if not isinstance(a, HoverLaw)]
+    # the fallback steps apply the last climb's law, its clock running on
+    last = tracking[-1]
+    assert all(a.law is last.law for a in tracking[-tail - 1:])
+    assert [a.t0 for a in tracking[-tail - 1:]] == pytest.approx(
+        [scn.h * k for k in range(tail + 1)])
+    assert abs(recs[-1].x_next[3]) < 0.1  # at rest at the end
 
 
 def test_stations_climb_with_a_certified_return_on_every_step(run):
@@ -86,6 +139,37 @@ def test_stations_climb_with_a_certified_return_on_every_step(run):
         assert np.all(u[:, 0] > 0), r.k
         # upright: within the set's roll of the trim
         assert np.all(np.abs(r.plant_path[:, 4] - a.trim) < a.design.phi_max), r.k
+
+
+def test_climbs_track_a_moving_reference_with_a_certified_return_on_every_step(climbing):
+    """With ``[safety] climb`` (the default) the station moves at speed
+    (:mod:`safemm.climb`): every step after the first is a certified climb, every state is
+    inside its predicted set, the thrust is positive and the roll within ``phi_max`` of the
+    leg's trim on every state the plant passed through, and it climbs faster than the
+    station steps of the same scenario."""
+    scn, s, recs, laws, _, _ = climbing
+    assert not s["interrupted"] and "error" not in s
+    assert s["steps"] == len(recs) == STEPS
+    assert s["uncertified_fallback_steps"] <= 1
+    assert all(r.return_certified for r in recs[1:])
+    climbs = [r for r in recs if any(e.startswith("climb:") for e in r.events)]
+    assert len(climbs) >= STEPS - 2 and all(r.mode == "explore" for r in climbs)
+    assert s["unsafe_entries"] == 0 and s["safe"] is True
+    assert all(r.containment_checked for r in recs[1:])
+    assert s["containment"]["violations"] == 0
+    for r, a in zip(recs, laws):
+        if isinstance(a, HoverLaw):  # the start station's law, or a station step's
+            continue
+        law = a.law
+        ts = a.t0 + np.linspace(0.0, scn.h, len(r.plant_path))
+        for x, t in zip(r.plant_path, ts):
+            u = law.act_at(x[None], t)[0]
+            assert u[0] > 0, r.k
+            assert abs(x[4] - law.leg_at(t).law.trim) < law.design.phi_max, r.k
+    # measured: 0.48-0.51 m in the 12 steps, and 0.28-0.30 m/s over the last 4 (the
+    # station steps of the same runs: 0.27 m, 0.10 m/s)
+    assert recs[-1].x_next[2] > scn.x0[2] + 0.4
+    assert (recs[-1].x_next[2] - recs[-5].x_next[2]) / (4 * scn.h) > 0.2
 
 
 def test_station_steps_are_logged(run):
