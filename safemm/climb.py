@@ -16,7 +16,11 @@ with the feed-forward ``w_ff - a`` (its trim and ``|G|`` computed from
 :class:`~safemm.hover.NormalisedHover`, with the same deviation ``dw = w - w_ff`` as at a
 fixed station. So the certified invariant ellipsoid of the ``|G|`` range (and band level)
 holds around the moving reference for as long as the leg lasts, provided the wind band
-over every altitude the set sweeps during the leg lies within the level.
+over every altitude the set sweeps during the leg lies within the level. Alternatively
+the law keeps the wind's own feed-forward and the reference's acceleration is carried as
+one more disturbance (the deviation the law meets is ``dw - a``): then every leg of a
+chain shares one trim and one set, and nothing jumps where legs meet
+(:func:`_chain_carried`, tried first for each candidate).
 
 A climb certificate is a chain of legs, each certified so:
 
@@ -42,13 +46,13 @@ over the set's altitudes, eq. (23) up to the residual, and the plant sampling th
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from safemm.box import Box
 from safemm.certify import ReturnCertificate
 from safemm.hover import HoverDesign, HoverLaw, hover_law
-from safemm.interval import NUMPY_OPS
 from safemm.reach import intersects_any
 
 __all__ = ["ClimbDesign", "Leg", "TrackingLaw", "climb", "set_inside"]
@@ -61,10 +65,10 @@ _VEL = (1, 3)  # vy, vz
 class ClimbDesign:
     """The accelerations a climb tries."""
 
-    accels: tuple[float, ...] = (1.0, 0.5, 0.25)
+    accels: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12)
     """Magnitudes of the reference's acceleration over the step's leg (m/s^2), tried in
     eight directions each and ranked by where the reference would stop."""
-    brakes: tuple[float, ...] = (1.0, 0.5, 0.25)
+    brakes: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12)
     """Decelerations of the braking leg (m/s^2), largest first (the first certified is
     taken)."""
     v_max: float = 2.0
@@ -118,7 +122,7 @@ class Leg:
         pts = np.array(pts)
         return pts.min(axis=0), pts.max(axis=0)
 
-    @property
+    @cached_property
     def half(self) -> np.ndarray:
         """Half-widths of the set's bounding box around the reference (state units)."""
         return self.scale * self.ell.extent(np.linalg.inv(self.law.T))
@@ -209,6 +213,7 @@ class TrackingLaw:
         return _Clocked(self, float(t0))
 
     def __call__(self, x) -> np.ndarray:
+        """The law at the certificate's start (``t = 0``)."""
         return self.act_at(np.asarray(x, float)[None], 0.0)[0]
 
 
@@ -245,6 +250,9 @@ def set_inside(a: Leg, b: Leg, t: float, margin: float = 1e-9) -> bool:
     (triangle inequality, spectral norms), which must not exceed ``s_b``."""
     pa, va = a.reference(t)
     pb, vb = b.reference(t)
+    if (a.law is b.law and a.ell is b.ell and a.scale <= b.scale
+            and np.array_equal(pa, pb) and np.array_equal(va, vb)):
+        return True  # one set (a chain with one trim)
     d = np.zeros(6)
     d[list(_POS)] = pa - pb
     d[list(_VEL)] = va - vb
@@ -270,8 +278,38 @@ def _wrap(x) -> np.ndarray:
     return x
 
 
+BAND_GRID = 1e-3
+"""Grid the GP inputs of a band query are rounded out to (m): one climb asks for the band
+over many nearly equal altitude ranges, and a query over the rounded (larger) range is a
+sound stand-in for every range inside it."""
+
+
+class _Bands:
+    """The GP band over boxes of states for one climb, each query's GP inputs rounded
+    outward by one to two :data:`BAND_GRID` cells, so that nearly equal queries share
+    one answer (the band over a superset: sound)."""
+
+    def __init__(self, sc, bound) -> None:
+        self.gi = list(sc.system.gp_inputs)
+        self.bound = bound
+        self.memo: dict = {}
+
+    def __call__(self, lo, hi):
+        k_lo = np.floor(np.asarray(lo, float)[self.gi] / BAND_GRID) - 1.0
+        k_hi = np.ceil(np.asarray(hi, float)[self.gi] / BAND_GRID) + 1.0
+        key = (tuple(k_lo), tuple(k_hi))
+        out = self.memo.get(key)
+        if out is None:
+            qlo, qhi = k_lo * BAND_GRID, k_hi * BAND_GRID
+            wlo, whi = self.bound.box_bounds(qlo[None], qhi[None])
+            out = (np.asarray(wlo, float)[0], np.asarray(whi, float)[0])
+            self.memo[key] = out
+        return out
+
+
 class _Chain:
-    """Legs being built for one candidate: each certified in turn."""
+    """Legs being built for one candidate: each certified in turn (``bound`` a
+    :class:`_Bands`)."""
 
     def __init__(self, sc, bound) -> None:
         self.sc, self.bound = sc, bound
@@ -285,7 +323,7 @@ class _Chain:
         p0, v0, a = (np.asarray(v, float) for v in (p0, v0, a))
         ref = np.zeros(6)
         ref[list(_POS)] = p0
-        wlo, whi = sc._band(self.bound, ref, ref)
+        wlo, whi = self.bound(ref, ref)
         if not np.all(np.isfinite(wlo) & np.isfinite(whi)):
             return None, "the GP has no bound at the reference"
         ff0 = 0.5 * (wlo + whi)
@@ -301,21 +339,33 @@ class _Chain:
         why = f"no band level is certified for |G| in [{dg.g_lo:g}, {dg.g_hi:g}]"
         for i in order[:3]:
             dg, levels = sc.designs[i], sc.levels[i]
+            off_range = False
+            need_seen = 0.0
             for beta, ell in levels:
+                if beta < need_seen:
+                    continue  # a larger set only widens the band over it
                 for scale, u_lo, u_hi in [(1.0, ell.u_lo, ell.u_hi), *ell.grown]:
                     if sc._inputs_reason(u_lo, u_hi):
                         break
-                    leg, reason, stop = self._try(t0, t1, p0, v0, a, ff0, dg, beta, ell,
+                    leg, reason, need = self._try(t0, t1, p0, v0, a, ff0, dg, beta, ell,
                                                   scale, holds, after)
                     if leg is not None:
                         return leg, ""
                     if i == order[0] or "|G|" not in reason:
                         why = reason
-                    if stop:
+                    off_range |= "|G|" in reason
+                    if need is not None:
+                        need_seen = max(need_seen, need)
                         break
+            if not off_range:
+                break  # the other ranges are only for a |G| the feed-forward moved
         return None, why
 
     def _try(self, t0, t1, p0, v0, a, ff0, dg, beta, ell, scale, holds, after):
+        """One level and scale: ``(leg, reason, need)``, ``need`` None when a larger
+        scale may do (the set did not hold the state or the set before), else the band
+        this level's set needs (infinite when no larger set can do better: it would meet
+        the same unsafe box or region)."""
         sc = self.sc
         t_end = t1 if np.isfinite(t1) else t0
 
@@ -326,37 +376,37 @@ class _Chain:
         ff = ff0
         for _ in range(3):
             lo, hi = make(ff).box(t0, t_end)
-            wlo, whi = sc._band(self.bound, lo, hi)
+            wlo, whi = self.bound(lo, hi)
             if not np.all(np.isfinite(wlo) & np.isfinite(whi)):
-                return None, "the GP has no bound over the leg's altitudes", True
+                return None, "the GP has no bound over the leg's altitudes", np.inf
             new = 0.5 * (wlo + whi)
             if np.allclose(new, ff, atol=1e-9):
                 break
             ff = new
         leg = make(ff)
         lo, hi = leg.box(t0, t_end)
-        wlo, whi = sc._band(self.bound, lo, hi)
+        wlo, whi = self.bound(lo, hi)
         if not np.all(np.isfinite(wlo) & np.isfinite(whi)):
-            return None, "the GP has no bound over the leg's altitudes", True
+            return None, "the GP has no bound over the leg's altitudes", np.inf
         if not dg.g_lo <= leg.law.big_g <= dg.g_hi:
             return None, (f"|G| = {leg.law.big_g:.3g} m/s^2 of the leg leaves the certified "
-                          f"[{dg.g_lo:g}, {dg.g_hi:g}]"), True
+                          f"[{dg.g_lo:g}, {dg.g_hi:g}]"), 0.0
         c, s = abs(np.cos(leg.law.trim)), abs(np.sin(leg.law.trim))
         dw = np.maximum(np.abs(wlo - ff), np.abs(whi - ff))
         need = max(c * dw[0] + s * dw[1], s * dw[0] + c * dw[1])
         if need > beta:
-            return None, f"the band over the leg's set needs {need:.3g} m/s^2", True
+            return None, f"the band over the leg's set needs {need:.3g} m/s^2", float(need)
         if holds is not None:
             if not leg.value(holds[None], t0)[0] <= scale * scale * (1.0 - 1e-9):
-                return None, "the leg's set does not hold the state", False
+                return None, "the leg's set does not hold the state", None
         elif after is not None and not set_inside(after, leg, t0):
-            return None, "the set of the leg before does not fit in this leg's set", False
+            return None, "the set of the leg before does not fit in this leg's set", None
         if sc.region is not None and not (np.all(lo >= sc.region.lo)
                                           and np.all(hi <= sc.region.hi)):
-            return None, "the leg's set leaves the region of the GP's domain", True
+            return None, "the leg's set leaves the region of the GP's domain", np.inf
         if intersects_any(lo[None], hi[None], sc.unsafe)[0]:
-            return None, "the leg's set meets an unsafe box", True
-        return Leg(t0, t1, p0, v0, a, leg.law, ell, scale, beta, float(need)), "", True
+            return None, "the leg's set meets an unsafe box", np.inf
+        return Leg(t0, t1, p0, v0, a, leg.law, ell, scale, beta, float(need)), "", None
 
 
 def _chain(sc, bound, x, p0, v0, a, h, brakes):
@@ -389,6 +439,88 @@ def _chain(sc, bound, x, p0, v0, a, h, brakes):
     return None, last_why
 
 
+def _plan(p0, v0, a, h, brake):
+    """The reference's legs ``(t0, t1, p, v, acc)``: ``a`` for ``h``, then braking at
+    ``brake`` to rest (none when it is at rest, or ``brake`` None), then the hold."""
+    p1 = p0 + v0 * h + 0.5 * a * h * h
+    v1 = v0 + a * h
+    speed = float(np.linalg.norm(v1))
+    out = [(0.0, h, p0, v0, a)]
+    t, p = h, p1
+    if speed > 1e-9 and brake is not None:
+        dur = speed / brake
+        acc = -brake * v1 / speed
+        out.append((t, t + dur, p1, v1, acc))
+        t, p = t + dur, p1 + v1 * dur + 0.5 * acc * dur * dur
+    out.append((t, np.inf, p, np.zeros(2), np.zeros(2)))
+    return out, speed
+
+
+def _chain_carried(sc, bound, x, p0, v0, a, h, brakes):
+    """The legs of one candidate acceleration ``a`` with one trim for the whole chain: the
+    law's feed-forward is the wind's alone, and the reference's acceleration is carried as
+    a disturbance. In the error coordinates the hover law then meets the deviation
+    ``dw - a``, so ``|d_b| <= |c a_1 + s a_2| + |c| dw_1 + |s| dw_2`` (and ``d_a`` alike)
+    must lie within the level over every leg's swept set. The legs share one set, so where
+    they meet nothing jumps. ``(legs, "")`` or ``(None, reason)``."""
+    ref = np.zeros(6)
+    ref[list(_POS)] = p0
+    wlo, whi = bound(ref, ref)
+    if not np.all(np.isfinite(wlo) & np.isfinite(whi)):
+        return None, "the GP has no bound at the reference"
+    ff = 0.5 * (wlo + whi)
+    g0 = float(np.hypot(ff[0], sc.design.a_g - ff[1]))
+    dg, levels = sc._levels_for(g0)
+    if dg is None:
+        return None, (f"|G| = {g0:.3g} m/s^2 at the reference lies outside the certified "
+                      f"[{sc.design.g_lo:g}, {sc.design.g_hi:g}]")
+    law = hover_law((0.0, 0.0), ff, dg, sc.input_box)
+    c, s = np.cos(law.trim), np.sin(law.trim)
+    why = f"no band level is certified for |G| in [{dg.g_lo:g}, {dg.g_hi:g}]"
+    plans = [_plan(p0, v0, a, h, b)[0] for b in brakes]
+    for beta, ell in levels:
+        for scale, u_lo, u_hi in [(1.0, ell.u_lo, ell.u_hi), *ell.grown]:
+            if sc._inputs_reason(u_lo, u_hi):
+                break
+            first = Leg(*plans[0][0], law, ell, scale, beta, 0.0)
+            if not first.value(x[None], 0.0)[0] <= scale * scale * (1.0 - 1e-9):
+                why = "the set does not hold the state"
+                continue
+            grew = False
+            for brake, plan in zip(brakes, plans):
+                legs, bad = [], ""
+                for t0, t1, p, v, acc in plan:
+                    leg = Leg(t0, t1, p, v, acc, law, ell, scale, beta, 0.0)
+                    lo, hi = leg.box(t0, t1 if np.isfinite(t1) else t0)
+                    blo, bhi = bound(lo, hi)
+                    if not np.all(np.isfinite(blo) & np.isfinite(bhi)):
+                        bad = "the GP has no bound over the leg's altitudes"
+                        break
+                    dw = np.maximum(np.abs(blo - ff), np.abs(bhi - ff))
+                    need = max(abs(c * acc[0] + s * acc[1]) + abs(c) * dw[0] + abs(s) * dw[1],
+                               abs(-s * acc[0] + c * acc[1]) + abs(s) * dw[0] + abs(c) * dw[1])
+                    if need > beta:
+                        bad = f"the band and the reference's acceleration need {need:.3g} m/s^2"
+                        grew = True
+                        break
+                    if sc.region is not None and not (np.all(lo >= sc.region.lo)
+                                                      and np.all(hi <= sc.region.hi)):
+                        bad = "the set leaves the region of the GP's domain"
+                        break
+                    if intersects_any(lo[None], hi[None], sc.unsafe)[0]:
+                        bad = "the set meets an unsafe box"
+                        break
+                    legs.append(Leg(t0, t1, p, v, acc, law, ell, scale, beta, float(need)))
+                if not bad:
+                    return legs, ""
+                why = f"braking at {brake:g} m/s^2: {bad}"
+                if len(plan) == 2:
+                    break  # at rest after the step: no brake to vary
+            if grew:
+                break  # a larger set only widens the band over it
+    return None, why
+
+
 def _certificate(law: TrackingLaw, h: float) -> ReturnCertificate:
     """The boxes of the moving set at the step nodes (and between them), until the hold."""
     t_hold = law.legs[-1].t0
@@ -414,6 +546,85 @@ def _certificate(law: TrackingLaw, h: float) -> ReturnCertificate:
                              np.array(ehi), Box(flo, fhi), controller=law)
 
 
+NAV_CELL = 0.1
+"""Cell of the grid of :func:`_navigation` (m)."""
+
+
+def _navigation(sc, goal: Box):
+    """Distance to the goal box on ``(y, z)`` around the unsafe boxes: shortest paths on a
+    grid of ``NAV_CELL`` (8 neighbours) over the region, the unsafe boxes grown by the
+    smallest certified set's half-widths; straight-line distance where the grid does not
+    reach (no region, or a point off it). Only the ranking of climbs uses it: every leg is
+    still certified against the unsafe boxes themselves."""
+    key = (id(goal), tuple(goal.lo), tuple(goal.hi))
+    cache = sc.__dict__.setdefault("_nav", {})
+    if key in cache:
+        return cache[key]
+    glo, ghi = goal.lo[list(_POS)], goal.hi[list(_POS)]
+
+    def straight(p):
+        return float(np.linalg.norm(np.maximum(np.maximum(glo - p, p - ghi), 0.0)))
+
+    region = sc.region
+    if region is None or not np.all(np.isfinite(region.lo[list(_POS)])) or not np.all(
+            np.isfinite(region.hi[list(_POS)])):
+        cache[key] = straight
+        return straight
+    lo, hi = region.lo[list(_POS)], region.hi[list(_POS)]
+    shape = np.maximum(np.ceil((hi - lo) / NAV_CELL).astype(int), 1) + 1
+    ys = lo[0] + NAV_CELL * np.arange(shape[0])
+    zs = lo[1] + NAV_CELL * np.arange(shape[1])
+    yy, zz = np.meshgrid(ys, zs, indexing="ij")
+    # half the smallest set's lateral half-width (b, in the hover frame) on both axes
+    sets = [ell for lv in sc.levels for _, ell in lv[:1]]
+    grow = 0.5 * min((float(ell.radius[0]) for ell in sets), default=0.0)
+    free = np.ones(shape, bool)
+    for ub in sc.unsafe:
+        ulo, uhi = ub.lo[list(_POS)] - grow, ub.hi[list(_POS)] + grow
+        free &= ~((yy >= ulo[0]) & (yy <= uhi[0]) & (zz >= ulo[1]) & (zz <= uhi[1]))
+    dist = np.full(shape, np.inf)
+    inside = ((yy >= glo[0]) & (yy <= ghi[0]) & (zz >= glo[1]) & (zz <= ghi[1])) & free
+    if not inside.any():
+        cache[key] = straight
+        return straight
+    import heapq
+
+    dist[inside] = 0.0
+    heap = [(0.0, int(i), int(j)) for i, j in np.argwhere(inside)]
+    heapq.heapify(heap)
+    steps = [(di, dj, NAV_CELL * float(np.hypot(di, dj))) for di in (-1, 0, 1)
+             for dj in (-1, 0, 1) if di or dj]
+    while heap:
+        d, i, j = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        for di, dj, c in steps:
+            a, b = i + di, j + dj
+            if 0 <= a < shape[0] and 0 <= b < shape[1] and free[a, b] and d + c < dist[a, b]:
+                dist[a, b] = d + c
+                heapq.heappush(heap, (d + c, a, b))
+
+    far = float(np.max(dist[np.isfinite(dist)]))
+
+    def nav(p):
+        """Bilinear in the grid's distances (the corners that are finite)."""
+        q = (np.asarray(p, float) - lo) / NAV_CELL
+        i, j = np.floor(q).astype(int)
+        fy, fz = q - (i, j)
+        num = den = 0.0
+        for a, b, wgt in ((i, j, (1 - fy) * (1 - fz)), (i + 1, j, fy * (1 - fz)),
+                          (i, j + 1, (1 - fy) * fz), (i + 1, j + 1, fy * fz)):
+            if 0 <= a < shape[0] and 0 <= b < shape[1] and np.isfinite(dist[a, b]):
+                num += wgt * dist[a, b]
+                den += wgt
+        if den > 1e-9:
+            return num / den
+        return straight(p) + far
+
+    cache[key] = nav
+    return nav
+
+
 def climb(sc, bound, x, p0, v0, goal: Box, h: float, design: ClimbDesign | None = None
           ) -> tuple[ReturnCertificate | None, str]:
     """The climb certificate from the reference ``(p0, v0)`` (``(y, z)`` m and m/s) at
@@ -426,11 +637,7 @@ def climb(sc, bound, x, p0, v0, goal: Box, h: float, design: ClimbDesign | None 
     if x.shape != (6,) or not np.all(np.isfinite(x)):
         raise ValueError(f"climb needs a finite state of 6 components, got {x!r}")
     p0, v0 = np.asarray(p0, float), np.asarray(v0, float)
-    glo, ghi = goal.lo[list(_POS)], goal.hi[list(_POS)]
-
-    def gap(p):
-        return float(np.linalg.norm(np.maximum(np.maximum(glo - p, p - ghi), 0.0)))
-
+    gap = _navigation(sc, goal)
     b0 = design.brakes[-1]
     cand = []
     dirs = np.arange(8) * (np.pi / 4)
@@ -444,21 +651,17 @@ def climb(sc, bound, x, p0, v0, goal: Box, h: float, design: ClimbDesign | None 
         stop = p1 + (v1 * sp / (2 * b0) if sp > 0 else 0.0)
         cand.append((gap(stop), float(np.linalg.norm(a)), tuple(a)))
     cand.sort()
+    bound = _Bands(sc, bound)
     why = "no acceleration is certified"
     for _, _, a in cand:
-        legs, reason = _chain(sc, bound, x, p0, v0, np.array(a), h, design.brakes)
+        a = np.array(a)
+        # one trim for the chain first (no jumps, so no grown sets); else each leg's own
+        legs, reason = _chain_carried(sc, bound, x, p0, v0, a, h, design.brakes)
+        if legs is None:
+            legs, reason = _chain(sc, bound, x, p0, v0, a, h, design.brakes)
         if legs is not None:
             law = TrackingLaw(tuple(legs), sc.designs[0], sc.input_box)
             return _certificate(law, h), ""
         why = reason
     return None, f"no climb is certified (last: {why})"
 
-
-def law_inputs(law: TrackingLaw, x, t: float) -> np.ndarray:
-    """The law's inputs at ``x`` (``(N, 6)``) at time ``t`` without clipping (for tests):
-    the leg's hover law on the error coordinates."""
-    leg = law.leg_at(t)
-    e = leg.shifted(np.atleast_2d(x), t)
-    e[:, 4] = (e[:, 4] + np.pi) % (2 * np.pi) - np.pi
-    u1, u2 = leg.law.law(list(e.T), NUMPY_OPS)
-    return np.stack([np.broadcast_to(u1, len(e)), np.broadcast_to(u2, len(e))], axis=1)

@@ -40,6 +40,7 @@ import dataclasses
 import hashlib
 import os
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -200,12 +201,12 @@ class HoverLaw:
         """``"(y, z) = (..., ...) m"``, for events."""
         return f"(y, z) = ({self.station[0]:.3g}, {self.station[1]:.3g}) m"
 
-    @property
+    @cached_property
     def big_g(self) -> float:
         """``|G|`` (m/s^2)."""
         return float(np.hypot(self.wind_ff[0], self.design.a_g - self.wind_ff[1]))
 
-    @property
+    @cached_property
     def trim(self) -> float:
         """``theta_e`` (rad)."""
         return float(np.arctan2(self.wind_ff[0], self.design.a_g - self.wind_ff[1]))
@@ -218,7 +219,7 @@ class HoverLaw:
     def w_nominal(self) -> np.ndarray:
         return np.asarray(self.wind_ff, float)
 
-    @property
+    @cached_property
     def T(self) -> np.ndarray:
         """``zeta = T (x - x_e)`` (``(6, 6)``)."""
         c, s, g = np.cos(self.trim), np.sin(self.trim), self.big_g
@@ -231,6 +232,7 @@ class HoverLaw:
         t[2] += -kv * t[3]
         t[4, 4] = -g
         t[5, 5] = -g
+        t.flags.writeable = False
         return t
 
     def domain(self, lo, hi) -> np.ndarray:

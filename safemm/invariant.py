@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg as sl
@@ -118,14 +119,22 @@ class InvariantEllipsoid:
     def groups(self) -> tuple[tuple[int, ...], ...]:
         return self.blocks or (tuple(range(len(self.x_e))),)
 
+    @cached_property
+    def _blocks(self) -> tuple[tuple[list[int], np.ndarray, np.ndarray], ...]:
+        """Per group: its indices, ``X_b`` and ``X_b^-1``."""
+        out = []
+        for b in self.groups:
+            xb = self.X[np.ix_(b, b)]
+            out.append((list(b), xb, np.linalg.inv(xb)))
+        return tuple(out)
+
     def value(self, e) -> np.ndarray:
         """``max_b e_b^T X_b^-1 e_b`` at the offsets ``e`` (``(N, n)``): at most 1 in the
         set."""
         e = np.atleast_2d(np.asarray(e, float))
         out = np.zeros(len(e))
-        for b in self.groups:
-            pb = np.linalg.inv(self.X[np.ix_(b, b)])
-            eb = e[:, list(b)]
+        for b, _, pb in self._blocks:
+            eb = e[:, b]
             out = np.maximum(out, np.einsum("ni,ij,nj->n", eb, pb, eb))
         return out
 
@@ -138,9 +147,9 @@ class InvariantEllipsoid:
         ``sum_b sqrt(r_b X_b r_b^T)``."""
         rows = np.atleast_2d(np.asarray(rows, float))
         out = np.zeros(len(rows))
-        for b in self.groups:
-            rb = rows[:, list(b)]
-            out += np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", rb, self.X[np.ix_(b, b)], rb), 0))
+        for b, xb, _ in self._blocks:
+            rb = rows[:, b]
+            out += np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", rb, xb, rb), 0))
         return out
 
 

@@ -108,17 +108,27 @@ def test_a_climb_from_rest_accelerates_towards_the_goal_brakes_and_holds(sc):
 
 
 def test_monte_carlo_oracle_never_leaves_a_climb(sc):
-    """2,000 trajectories through a climb from rest and one from a reference already
-    moving up at 0.3 m/s, under winds inside a band whose need (0.199 m/s^2) is at the
-    certified level's 0.2: none leaves the set in force."""
-    b = 0.18
+    """2,100 trajectories through climbs, under winds inside the band: none leaves the set
+    in force. Two climbs whose legs each feed their acceleration forward (the band's need,
+    0.199 m/s^2, is at the certified level's 0.2, so nothing is left to carry), from rest
+    and from a reference already moving up at 0.3 m/s, with grown sets where the trim
+    jumps; and one whose legs share one trim and carry the reference's acceleration as a
+    disturbance (a narrow band)."""
     x = _hover_state(sc)
-    for v0 in (np.zeros(2), np.array([0.0, 0.3])):
+    # accelerations small enough to carry
+    gentle = StationCertifier(make_system("quadrotor"), U, (), None, design=HoverDesign(),
+                              betas=(0.2, 0.3), climb=ClimbDesign(accels=(0.1,), brakes=(0.1,)))
+    for c, b, v0, shared in ((sc, 0.18, np.zeros(2), False),
+                             (sc, 0.18, np.array([0.0, 0.3]), False),
+                             (gentle, 0.05, np.zeros(2), True)):
         xs = x.copy()
         xs[[1, 3]] = v0
-        cert, why = sc.climb(_band(b), xs, xs[[0, 2]], v0, GOAL, H)
+        cert, why = c.climb(_band(b), xs, xs[[0, 2]], v0, GOAL, H)
         assert cert is not None, why
-        worst = _oracle(cert.controller, b, 1000)
+        law = cert.controller
+        assert (len({id(leg.law) for leg in law.legs}) == 1) == shared
+        assert law.legs[0].a[1] > 0
+        worst = _oracle(law, b, 700)
         assert worst <= 1.0 + 1e-7, f"left the set: V = {worst}"
 
 
