@@ -172,3 +172,41 @@ def test_a_climb_is_refused_with_a_reason(sc):
         sc.climb(_band(0.05), np.full(6, np.nan), x[[0, 2]], np.zeros(2), GOAL, H)
     with pytest.raises(ValueError, match="accels"):
         ClimbDesign(accels=())
+
+
+def test_band_queries_are_rounded_outward(sc):
+    """The shared band queries of a climb hold the band over the exact box."""
+    from safemm.climb import _Bands
+
+    class Sloped:
+        """A band that widens with the box (so rounding inwards would show)."""
+
+        def box_bounds(self, lo, hi):
+            return WIND - 0.1 - (hi - lo), WIND + 0.1 + (hi - lo) + 0.01 * hi
+
+    bands = _Bands(sc, Sloped())
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        z = rng.uniform(-3, 3)
+        lo = np.zeros(6)
+        hi = np.zeros(6)
+        lo[2], hi[2] = z, z + rng.uniform(0, 0.5)
+        wlo, whi = bands(lo, hi)
+        elo, ehi = Sloped().box_bounds(lo[[2]][None], hi[[2]][None])
+        assert np.all(wlo <= elo[0]) and np.all(ehi[0] <= whi)
+
+
+def test_climbs_are_ranked_around_the_unsafe_boxes():
+    """Under a pillar the distance to the goal goes round it: a point beside the pillar
+    is nearer than one right under it at the same height."""
+    from safemm.climb import _navigation
+
+    pillar = Box(np.array([-1.0, -np.inf, 4.0, -np.inf, -np.inf, -np.inf]),
+                 np.array([1.0, np.inf, 7.0, np.inf, np.inf, np.inf]))
+    region = Box(np.array([-5.0, -30, -3.0, -30, -7, -7]), np.array([5.0, 30, 13.0, 30, 7, 7]))
+    walled = StationCertifier(make_system("quadrotor"), U, (pillar,), region,
+                              design=HoverDesign(), betas=(0.2,), climb=ClimbDesign())
+    nav = _navigation(walled, GOAL)
+    assert nav(np.array([0.0, 3.5])) > nav(np.array([3.0, 3.5])) + 0.5  # 6.47 against 5.5
+    assert nav(np.array([0.0, 9.5])) == 0.0
+    assert nav(np.array([0.0, 0.0])) > nav(np.array([0.0, 8.0]))
