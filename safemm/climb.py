@@ -188,8 +188,10 @@ class TrackingLaw:
                 f"({self.station[0]:.3g}, {self.station[1]:.3g}) m")
 
     def leg_at(self, t: float) -> Leg:
+        """The leg in force at ``t``; at a leg's end (within 1 ns, the rounding of a sample
+        time ``t0 + k dt``) the next one."""
         for leg in self.legs:
-            if t < leg.t1:
+            if t < leg.t1 - 1e-9:
                 return leg
         return self.legs[-1]
 
@@ -409,8 +411,18 @@ class _Chain:
         return Leg(t0, t1, p0, v0, a, leg.law, ell, scale, beta, float(need)), "", None
 
 
+def _on_samples(dur: float, dt: float) -> float:
+    """``dur`` rounded up to whole samples of ``dt``: a leg whose acceleration is fed
+    forward must end on a sample of the plant (``h`` is a whole number of them), so that
+    no held input of one leg's law is applied under the next leg's reference (between
+    samples neither certificate would cover it)."""
+    return max(1, int(np.ceil(dur / dt - 1e-9))) * dt
+
+
 def _chain(sc, bound, x, p0, v0, a, h, brakes):
-    """The legs of one candidate acceleration ``a``, or ``(None, reason)``."""
+    """The legs of one candidate acceleration ``a`` (each leg feeding its acceleration
+    forward), or ``(None, reason)``. The braking legs end on the plant's samples
+    (:func:`_on_samples`): their deceleration is ``speed / duration``, at most the brake's."""
     ch = _Chain(sc, bound)
     first, why = ch.leg(0.0, h, p0, v0, a, holds=x)
     if first is None:
@@ -422,8 +434,8 @@ def _chain(sc, bound, x, p0, v0, a, h, brakes):
         legs = [first]
         t = h
         if brake is not None:
-            dur = speed / brake
-            leg, why = ch.leg(t, t + dur, p1, v1, -brake * v1 / speed, after=first)
+            dur = _on_samples(speed / brake, sc.design.sample_dt)
+            leg, why = ch.leg(t, t + dur, p1, v1, -(speed / dur) * v1 / speed, after=first)
             if leg is None:
                 last_why = f"braking at {brake:g} m/s^2: {why}"
                 continue
@@ -637,6 +649,10 @@ def climb(sc, bound, x, p0, v0, goal: Box, h: float, design: ClimbDesign | None 
     if x.shape != (6,) or not np.all(np.isfinite(x)):
         raise ValueError(f"climb needs a finite state of 6 components, got {x!r}")
     p0, v0 = np.asarray(p0, float), np.asarray(v0, float)
+    dt = sc.design.sample_dt
+    if not abs(h / dt - round(h / dt)) <= 1e-6:
+        return None, (f"no climb: the step h = {h:g} s is not a whole number of the law's "
+                      f"samples ({dt:g} s), so legs cannot end on them")
     gap = _navigation(sc, goal)
     b0 = design.brakes[-1]
     cand = []

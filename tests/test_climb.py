@@ -101,6 +101,8 @@ def test_a_climb_from_rest_accelerates_towards_the_goal_brakes_and_holds(sc):
     # each leg's set holds the one before where they meet
     for a, b in zip(law.legs, law.legs[1:]):
         assert set_inside(a, b, b.t0)
+        # legs end on the plant's samples
+        assert abs(b.t0 / law.sample_dt - round(b.t0 / law.sample_dt)) < 1e-6
     # the boxes hold the sets: at the step's end the reference is inside the box
     lo, hi = cert.box_at(H)
     p, v = law.reference(H)
@@ -170,6 +172,8 @@ def test_a_climb_is_refused_with_a_reason(sc):
     assert off.climb(_band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, H) == (None, "climbing is off")
     with pytest.raises(ValueError, match="finite state"):
         sc.climb(_band(0.05), np.full(6, np.nan), x[[0, 2]], np.zeros(2), GOAL, H)
+    cert, why = sc.climb(_band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, 0.2005)
+    assert cert is None and "whole number" in why
     with pytest.raises(ValueError, match="accels"):
         ClimbDesign(accels=())
 
