@@ -643,8 +643,11 @@ def climb(sc, bound, x, p0, v0, goal: Box, h: float, design: ClimbDesign | None 
     the measured state ``x``: the candidate acceleration whose reference stops nearest the
     goal box (``goal``, on ``(y, z)``) among those whose chain of legs (module docstring)
     is certified, with ``sc`` a :class:`~safemm.hover.StationCertifier` and ``h`` the
-    step (s). ``(None, reason)`` when no candidate is certified."""
-    design = design or ClimbDesign()
+    step (s). ``design`` None: ``sc.climb_design``; ``(None, "climbing is off")`` when
+    that is None too. ``(None, reason)`` when no candidate is certified."""
+    design = design or getattr(sc, "climb_design", None)
+    if design is None:
+        return None, "climbing is off"
     x = _wrap(x)
     if x.shape != (6,) or not np.all(np.isfinite(x)):
         raise ValueError(f"climb needs a finite state of 6 components, got {x!r}")

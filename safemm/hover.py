@@ -366,8 +366,8 @@ class StationCertifier:
         first.
     climb : ClimbDesign or None
         With a :class:`~safemm.climb.ClimbDesign`, the station moves at speed
-        (:meth:`climb`, :mod:`safemm.climb`) before station steps are tried; None: station
-        steps only.
+        (:func:`safemm.climb.climb`) before station steps are tried; None: station steps
+        only.
     """
 
     kind = "station"
@@ -561,15 +561,6 @@ class StationCertifier:
 
         k = kind(why)
         self.reasons[k] = self.reasons.get(k, 0) + 1
-
-    def climb(self, bound, x, p, v, goal: Box, h: float) -> tuple[ReturnCertificate | None, str]:
-        """A climb from the reference ``(p, v)`` at the measured state ``x``
-        (:func:`safemm.climb.climb`, with :attr:`climb_design`), or ``(None, reason)``."""
-        from safemm.climb import climb
-
-        if self.climb_design is None:
-            return None, "climbing is off"
-        return climb(self, bound, x, p, v, goal, h, self.climb_design)
 
     def advance(self, bound, x, station, goal: Box, *, held: bool = True
                 ) -> tuple[ReturnCertificate | None, str]:

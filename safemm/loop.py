@@ -207,8 +207,10 @@ class SafeController:
                 p, v = np.asarray(here, float), np.zeros(2)
             else:
                 p, v = np.array([x[0], x[2]], float), np.zeros(2)
-            cert, _ = self.planner.certifier.climb(bound, x, p, v, self.planner.goal,
-                                                   self.planner.h)
+            from safemm import climb
+
+            cert, _ = climb.climb(self.planner.certifier, bound, x, p, v, self.planner.goal,
+                                  self.planner.h)
         if cert is None:
             cert, _ = advance(bound, x, here, self.planner.goal,
                               held=self.certificate is not None)

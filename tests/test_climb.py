@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from safemm import Box
-from safemm.climb import ClimbDesign, TrackingLaw, set_inside
+from safemm.climb import ClimbDesign, TrackingLaw, climb, set_inside
 from safemm.hover import HoverDesign, StationCertifier
 from safemm.reach import IntervalBound
 from safemm.systems import make_system
@@ -91,7 +91,7 @@ def _hover_state(sc, z=5.0):
 
 def test_a_climb_from_rest_accelerates_towards_the_goal_brakes_and_holds(sc):
     x = _hover_state(sc)
-    cert, why = sc.climb(_band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, H)
+    cert, why = climb(sc, _band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, H)
     assert cert is not None and cert.certified, why
     law = cert.controller
     assert isinstance(law, TrackingLaw)
@@ -125,7 +125,7 @@ def test_monte_carlo_oracle_never_leaves_a_climb(sc):
                              (gentle, 0.05, np.zeros(2), True)):
         xs = x.copy()
         xs[[1, 3]] = v0
-        cert, why = c.climb(_band(b), xs, xs[[0, 2]], v0, GOAL, H)
+        cert, why = climb(c, _band(b), xs, xs[[0, 2]], v0, GOAL, H)
         assert cert is not None, why
         law = cert.controller
         assert (len({id(leg.law) for leg in law.legs}) == 1) == shared
@@ -137,14 +137,14 @@ def test_monte_carlo_oracle_never_leaves_a_climb(sc):
 def test_monte_carlo_oracle_of_a_climb_can_fail(sc):
     """Under twice the band the same oracle sees trajectories leave: it is not blind."""
     x = _hover_state(sc)
-    cert, why = sc.climb(_band(0.18), x, x[[0, 2]], np.zeros(2), GOAL, H)
+    cert, why = climb(sc, _band(0.18), x, x[[0, 2]], np.zeros(2), GOAL, H)
     assert cert is not None, why
     assert _oracle(cert.controller, 0.36, 200) > 1.0
 
 
 def test_the_clocked_policy_is_the_law_at_the_sample_times(sc):
     x = _hover_state(sc)
-    cert, _ = sc.climb(_band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, H)
+    cert, _ = climb(sc, _band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, H)
     law = cert.controller
     pol = law.clocked(0.1)
     for k in range(5):
@@ -155,13 +155,13 @@ def test_the_clocked_policy_is_the_law_at_the_sample_times(sc):
 
 def test_a_climb_is_refused_with_a_reason(sc):
     x = _hover_state(sc)
-    cert, why = sc.climb(_band(2.0), x, x[[0, 2]], np.zeros(2), GOAL, H)
+    cert, why = climb(sc, _band(2.0), x, x[[0, 2]], np.zeros(2), GOAL, H)
     assert cert is None and "no climb is certified" in why and "band" in why
     wall = Box(np.array([-np.inf, -np.inf, 5.3, -np.inf, -np.inf, -np.inf]),
                np.array([np.inf, np.inf, 6.0, np.inf, np.inf, np.inf]))
     walled = StationCertifier(make_system("quadrotor"), U, (wall,), None, design=HoverDesign(),
                               betas=(0.2, 0.3), climb=ClimbDesign())
-    cert, why = walled.climb(_band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, H)
+    cert, why = climb(walled, _band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, H)
     # below a ceiling the climb may hold or creep, but no leg's set meets the wall
     if cert is not None:
         for leg in cert.controller.legs:
@@ -169,10 +169,10 @@ def test_a_climb_is_refused_with_a_reason(sc):
             assert hi[2] < 5.3
     off = StationCertifier(make_system("quadrotor"), U, (), None, design=HoverDesign(),
                            betas=(0.2,))
-    assert off.climb(_band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, H) == (None, "climbing is off")
+    assert climb(off, _band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, H) == (None, "climbing is off")
     with pytest.raises(ValueError, match="finite state"):
-        sc.climb(_band(0.05), np.full(6, np.nan), x[[0, 2]], np.zeros(2), GOAL, H)
-    cert, why = sc.climb(_band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, 0.2005)
+        climb(sc, _band(0.05), np.full(6, np.nan), x[[0, 2]], np.zeros(2), GOAL, H)
+    cert, why = climb(sc, _band(0.05), x, x[[0, 2]], np.zeros(2), GOAL, 0.2005)
     assert cert is None and "whole number" in why
     with pytest.raises(ValueError, match="accels"):
         ClimbDesign(accels=())

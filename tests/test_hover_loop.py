@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from safemm import climb as climb_module
 from safemm.hover import HoverLaw, StationCertifier
 from safemm.logging.replay import read_run
 from safemm.loop import build_episode
@@ -60,7 +61,7 @@ def run(request, tmp_path_factory):
          # no station step or climb either (tests/test_station_steps.py drives those): the
          # fallback
          (StationCertifier, "advance", lambda self, *a, **kw: (None, "refused")),
-         (StationCertifier, "climb", lambda self, *a, **kw: (None, "refused"))],
+         (climb_module, "climb", lambda *a, **kw: (None, "refused"))],
         f"test-hover-loop-{request.param}")
     return scn, summary, records, laws, rrd, mcap
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from safemm import climb as climb_module
 from safemm.box import Box
 from safemm.hover import HoverLaw, StationCertifier
 from safemm.logging.replay import read_run
@@ -80,18 +81,18 @@ CLIMBS = 7
 def braking(request, tmp_path_factory):
     """Climbs certified for the first ``CLIMBS`` steps, then refused (and station steps
     too, and the explore MPC): the certificate in force goes on, braking and holding."""
-    real = StationCertifier.climb
+    real = climb_module.climb
     calls = {"n": 0}
 
-    def climb(self, *a, **kw):
+    def climb(*a, **kw):
         calls["n"] += 1
-        return real(self, *a, **kw) if calls["n"] <= CLIMBS else (None, "refused")
+        return real(*a, **kw) if calls["n"] <= CLIMBS else (None, "refused")
 
     def refuse(self, *a, **kw):
         return None, "refused"
 
     return _logged(request.param, True, tmp_path_factory,
-                   [(StationCertifier, "climb", climb), (StationCertifier, "advance", refuse)])
+                   [(climb_module, "climb", climb), (StationCertifier, "advance", refuse)])
 
 
 def test_a_refused_climb_falls_back_on_the_certified_brake_and_hold(braking):
