@@ -4,6 +4,9 @@ trajectories of eq. (23) under the tracking law, sampled and held every 1 ms (RK
 0.25 ms), from states inside the first leg's set, under bang-bang and random winds inside
 the band, through every leg and its jumps: none may leave the set of the leg in force."""
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -12,6 +15,9 @@ from safemm.climb import ClimbDesign, TrackingLaw, climb, set_inside
 from safemm.hover import HoverDesign, StationCertifier
 from safemm.reach import IntervalBound
 from safemm.systems import make_system
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _mc import rk4_held
 
 U = Box(np.array([0.0, -2 * np.pi]), np.array([40.0, 2 * np.pi]))
 WIND = np.array([1.0, 2.0])  # m/s^2, the band's centre
@@ -72,12 +78,7 @@ def _oracle(law: TrackingLaw, amp, n, hold_s=1.0, seed=3, dt=1e-3, sub=4):
         sw = signs[np.arange(n), np.minimum(k // period, 79)]
         rnd = rng.uniform(-1, 1, size=(n, 2))
         w = WIND + amp * np.where(bang[:, None], sw, rnd)
-        for _ in range(sub):
-            k1 = f(x, u, w)
-            k2 = f(x + 0.5 * h * k1, u, w)
-            k3 = f(x + 0.5 * h * k2, u, w)
-            k4 = f(x + h * k3, u, w)
-            x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = rk4_held(f, x, u, w, h, sub)
         leg = law.leg_at(t + dt)
         worst = max(worst, float(np.max(leg.value(x, t + dt))) / leg.scale ** 2)
     return worst
