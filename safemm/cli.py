@@ -644,6 +644,11 @@ def summary_line(summary: dict) -> str:
         # certified on every step, but never anything else: say why it never explored
         top = max(why_all, key=why_all.get)
         parts.append(f"fell back on every step, why: {top} ({why_all[top]} steps)")
+    held, why_held = summary.get("held_steps"), summary.get("held_reasons") or {}
+    if held and why_held and not summary.get("reached_goal"):
+        # certified, but standing still: say why it did not move nearer the goal
+        top = max(why_held, key=why_held.get)
+        parts.append(f"held its station on {held} steps, why: {top} ({why_held[top]} steps)")
     outside = summary.get("outside_safe_steps")
     if outside and uncertified:
         parts.append(f"ended outside the safe box on {outside} steps")

@@ -65,10 +65,10 @@ _VEL = (1, 3)  # vy, vz
 class ClimbDesign:
     """The accelerations a climb tries."""
 
-    accels: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12)
+    accels: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12, 0.06, 0.03)
     """Magnitudes of the reference's acceleration over the step's leg (m/s^2), tried in
     eight directions each and ranked by where the reference would stop."""
-    brakes: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12)
+    brakes: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12, 0.06, 0.03)
     """Decelerations of the braking leg (m/s^2), largest first (the first certified is
     taken)."""
     v_max: float = 2.0
@@ -125,7 +125,7 @@ class Leg:
     @cached_property
     def half(self) -> np.ndarray:
         """Half-widths of the set's bounding box around the reference (state units)."""
-        return self.scale * self.ell.extent(np.linalg.inv(self.law.T))
+        return self.scale * _extent(self.ell, self.law)
 
     def shifted(self, x, t: float) -> np.ndarray:
         """States ``x`` (``(N, 6)``) in the error coordinates at time ``t``."""
@@ -144,8 +144,8 @@ class Leg:
     def box(self, t_lo: float, t_hi: float) -> tuple[np.ndarray, np.ndarray]:
         """A box holding the set over ``[t_lo, t_hi]`` (within the leg)."""
         plo, phi = self.p_range(t_lo, t_hi)
-        v_a = self.reference(max(t_lo, self.t0))[1]
-        v_b = self.reference(min(t_hi, self.t1))[1]
+        sa, sb = max(t_lo, self.t0) - self.t0, min(t_hi, self.t1) - self.t0
+        v_a, v_b = self.v0 + self.a * sa, self.v0 + self.a * sb
         lo = self.law.equilibrium - self.half
         hi = self.law.equilibrium + self.half
         lo[list(_POS)] += plo
@@ -153,6 +153,21 @@ class Leg:
         lo[list(_VEL)] += np.minimum(v_a, v_b)  # v is linear in t over a leg
         hi[list(_VEL)] += np.maximum(v_a, v_b)
         return lo, hi
+
+
+def _extent(ell, law: HoverLaw) -> np.ndarray:
+    """Half-widths of ``ell``'s set in the states under ``law``'s coordinates (unscaled),
+    kept on ``ell`` by the law's trim, ``|G|`` and axial gains (which fix ``law.T``): the
+    legs of a climb's candidates share a few laws."""
+    memo = ell.__dict__.setdefault("_extent_memo", {})
+    key = (law.trim, law.big_g, law.design.axial_gains)
+    out = memo.get(key)
+    if out is None:
+        if len(memo) > 4096:
+            memo.clear()
+        out = memo[key] = ell.extent(np.linalg.inv(law.T))
+        out.flags.writeable = False
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -342,14 +357,14 @@ class _Chain:
         for i in order[:3]:
             dg, levels = sc.designs[i], sc.levels[i]
             off_range = False
-            need_seen = 0.0
-            for beta, ell in levels:
-                if beta < need_seen:
-                    continue  # a larger set only widens the band over it
+            need_seen: dict = {}  # per pole set
+            for beta, ell, dgl in levels:
+                if beta < need_seen.get(dgl.poles, 0.0):
+                    continue  # a larger set of these poles only widens the band over it
                 for scale, u_lo, u_hi in [(1.0, ell.u_lo, ell.u_hi), *ell.grown]:
                     if sc._inputs_reason(u_lo, u_hi):
                         break
-                    leg, reason, need = self._try(t0, t1, p0, v0, a, ff0, dg, beta, ell,
+                    leg, reason, need = self._try(t0, t1, p0, v0, a, ff0, dgl, beta, ell,
                                                   scale, holds, after)
                     if leg is not None:
                         return leg, ""
@@ -357,7 +372,7 @@ class _Chain:
                         why = reason
                     off_range |= "|G|" in reason
                     if need is not None:
-                        need_seen = max(need_seen, need)
+                        need_seen[dgl.poles] = max(need_seen.get(dgl.poles, 0.0), need)
                         break
             if not off_range:
                 break  # the other ranges are only for a |G| the feed-forward moved
@@ -486,11 +501,12 @@ def _chain_carried(sc, bound, x, p0, v0, a, h, brakes):
     if dg is None:
         return None, (f"|G| = {g0:.3g} m/s^2 at the reference lies outside the certified "
                       f"[{sc.design.g_lo:g}, {sc.design.g_hi:g}]")
-    law = hover_law((0.0, 0.0), ff, dg, sc.input_box)
-    c, s = np.cos(law.trim), np.sin(law.trim)
+    trim = hover_law((0.0, 0.0), ff, dg, sc.input_box).trim  # the poles do not move it
+    c, s = np.cos(trim), np.sin(trim)
     why = f"no band level is certified for |G| in [{dg.g_lo:g}, {dg.g_hi:g}]"
     plans = [_plan(p0, v0, a, h, b)[0] for b in brakes]
-    for beta, ell in levels:
+    for beta, ell, dgl in levels:
+        law = hover_law((0.0, 0.0), ff, dgl, sc.input_box)
         for scale, u_lo, u_hi in [(1.0, ell.u_lo, ell.u_hi), *ell.grown]:
             if sc._inputs_reason(u_lo, u_hi):
                 break
@@ -499,30 +515,19 @@ def _chain_carried(sc, bound, x, p0, v0, a, h, brakes):
                 why = "the set does not hold the state"
                 continue
             grew = False
+            seen: dict = {}  # the step's leg is every brake's first: checked once
             for brake, plan in zip(brakes, plans):
                 legs, bad = [], ""
-                for t0, t1, p, v, acc in plan:
-                    leg = Leg(t0, t1, p, v, acc, law, ell, scale, beta, 0.0)
-                    lo, hi = leg.box(t0, t1 if np.isfinite(t1) else t0)
-                    blo, bhi = bound(lo, hi)
-                    if not np.all(np.isfinite(blo) & np.isfinite(bhi)):
-                        bad = "the GP has no bound over the leg's altitudes"
+                for piece in plan:
+                    key = (piece[0], piece[1], *piece[2], *piece[3], *piece[4])
+                    if key not in seen:
+                        seen[key] = _carried_leg(sc, bound, ff, (c, s), piece, law, ell, scale,
+                                                 beta)
+                    leg, bad, over = seen[key]
+                    if leg is None:
+                        grew |= over
                         break
-                    dw = np.maximum(np.abs(blo - ff), np.abs(bhi - ff))
-                    need = max(abs(c * acc[0] + s * acc[1]) + abs(c) * dw[0] + abs(s) * dw[1],
-                               abs(-s * acc[0] + c * acc[1]) + abs(s) * dw[0] + abs(c) * dw[1])
-                    if need > beta:
-                        bad = f"the band and the reference's acceleration need {need:.3g} m/s^2"
-                        grew = True
-                        break
-                    if sc.region is not None and not (np.all(lo >= sc.region.lo)
-                                                      and np.all(hi <= sc.region.hi)):
-                        bad = "the set leaves the region of the GP's domain"
-                        break
-                    if intersects_any(lo[None], hi[None], sc.unsafe)[0]:
-                        bad = "the set meets an unsafe box"
-                        break
-                    legs.append(Leg(t0, t1, p, v, acc, law, ell, scale, beta, float(need)))
+                    legs.append(leg)
                 if not bad:
                     return legs, ""
                 why = f"braking at {brake:g} m/s^2: {bad}"
@@ -531,6 +536,31 @@ def _chain_carried(sc, bound, x, p0, v0, a, h, brakes):
             if grew:
                 break  # a larger set only widens the band over it
     return None, why
+
+
+def _carried_leg(sc, bound, ff, cs, piece, law, ell, scale, beta):
+    """One leg ``piece = (t0, t1, p, v, acc)`` of a carried chain: ``(leg, "", False)``, or
+    ``(None, reason, over)`` with ``over`` when the band and the acceleration exceed the
+    level (a larger set would only widen the band)."""
+    c, s = cs
+    t0, t1, p, v, acc = piece
+    lat, ax = abs(c * acc[0] + s * acc[1]), abs(-s * acc[0] + c * acc[1])
+    if max(lat, ax) > beta:
+        return None, f"the reference's acceleration alone needs {max(lat, ax):.3g} m/s^2", True
+    leg = Leg(t0, t1, p, v, acc, law, ell, scale, beta, 0.0)
+    lo, hi = leg.box(t0, t1 if np.isfinite(t1) else t0)
+    blo, bhi = bound(lo, hi)
+    if not np.all(np.isfinite(blo) & np.isfinite(bhi)):
+        return None, "the GP has no bound over the leg's altitudes", False
+    dw = np.maximum(np.abs(blo - ff), np.abs(bhi - ff))
+    need = max(lat + abs(c) * dw[0] + abs(s) * dw[1], ax + abs(s) * dw[0] + abs(c) * dw[1])
+    if need > beta:
+        return None, f"the band and the reference's acceleration need {need:.3g} m/s^2", True
+    if sc.region is not None and not (np.all(lo >= sc.region.lo) and np.all(hi <= sc.region.hi)):
+        return None, "the set leaves the region of the GP's domain", False
+    if intersects_any(lo[None], hi[None], sc.unsafe)[0]:
+        return None, "the set meets an unsafe box", False
+    return Leg(t0, t1, p, v, acc, law, ell, scale, beta, float(need)), "", False
 
 
 def _certificate(law: TrackingLaw, h: float) -> ReturnCertificate:
@@ -588,7 +618,7 @@ def _navigation(sc, goal: Box):
     zs = lo[1] + NAV_CELL * np.arange(shape[1])
     yy, zz = np.meshgrid(ys, zs, indexing="ij")
     # half the smallest set's lateral half-width (b, in the hover frame) on both axes
-    sets = [ell for lv in sc.levels for _, ell in lv[:1]]
+    sets = [ell for lv in sc.levels for _, ell, _ in lv]
     grow = 0.5 * min((float(ell.radius[0]) for ell in sets), default=0.0)
     free = np.ones(shape, bool)
     for ub in sc.unsafe:
@@ -644,7 +674,9 @@ def climb(sc, bound, x, p0, v0, goal: Box, h: float, design: ClimbDesign | None 
     goal box (``goal``, on ``(y, z)``) among those whose chain of legs (module docstring)
     is certified, with ``sc`` a :class:`~safemm.hover.StationCertifier` and ``h`` the
     step (s). ``design`` None: ``sc.climb_design``; ``(None, "climbing is off")`` when
-    that is None too. ``(None, reason)`` when no candidate is certified."""
+    that is None too. ``(None, reason)`` when no candidate is certified. A certified
+    climb comes with ``""`` when it is the candidate ranked first, else with why that one
+    was refused (the run's summary counts it for the steps that only hold)."""
     design = design or getattr(sc, "climb_design", None)
     if design is None:
         return None, "climbing is off"
@@ -671,8 +703,8 @@ def climb(sc, bound, x, p0, v0, goal: Box, h: float, design: ClimbDesign | None 
         cand.append((gap(stop), float(np.linalg.norm(a)), tuple(a)))
     cand.sort()
     bound = _Bands(sc, bound)
-    why = "no acceleration is certified"
-    for _, _, a in cand:
+    why = first = "no acceleration is certified"
+    for rank, (_, _, a) in enumerate(cand):
         a = np.array(a)
         # one trim for the chain first (no jumps, so no grown sets); else each leg's own
         legs, reason = _chain_carried(sc, bound, x, p0, v0, a, h, design.brakes)
@@ -680,7 +712,10 @@ def climb(sc, bound, x, p0, v0, goal: Box, h: float, design: ClimbDesign | None 
             legs, reason = _chain(sc, bound, x, p0, v0, a, h, design.brakes)
         if legs is not None:
             law = TrackingLaw(tuple(legs), sc.designs[0], sc.input_box)
-            return _certificate(law, h), ""
+            return _certificate(law, h), ("" if rank == 0 else
+                                          f"the climb nearest the goal was refused: {first}")
+        if rank == 0:
+            first = reason
         why = reason
     return None, f"no climb is certified (last: {why})"
 

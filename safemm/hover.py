@@ -51,7 +51,11 @@ from safemm.interval import NUMPY_OPS
 from safemm.invariant import InvariantEllipsoid, invariant_ellipsoid
 from safemm.reach import intersects_any
 
-__all__ = ["HoverDesign", "HoverLaw", "NormalisedHover", "StationCertifier", "hover_law"]
+__all__ = ["FINE", "HoverDesign", "HoverLaw", "NormalisedHover", "StationCertifier", "hover_law"]
+
+FINE = (((2.25, 3.0, 3.75, 4.5, 6.0, 8.0), (0.05, 0.1, 0.15, 0.2, 0.25, 0.3)),)
+"""The faster pole sets :class:`StationCertifier` certifies beside the base design, each
+with its band levels (m/s^2): the lateral poles 1.5 times the base's, the axial twice."""
 
 
 @dataclass(frozen=True)
@@ -354,7 +358,10 @@ class StationCertifier:
     region : Box or None
         Where return sets may lie (the GP's domain on ``z``); None: anywhere.
     design : HoverDesign
-        The law; its ``[g_lo, g_hi]`` is cut at ``g_splits`` into ranges certified apart.
+        The law; its ``[g_lo, g_hi]`` is cut at ``g_splits`` into ranges certified apart,
+        and certified again on ranges from the middle of one to the middle of the next, so
+        that every ``|G|`` lies well inside some range: a station near a cut keeps its set
+        when its feed-forward moves ``|G|`` a little.
     betas : sequence of float
         Band levels certified at construction (m/s^2, hover frame), smallest first.
     g_splits : sequence of float
@@ -368,6 +375,12 @@ class StationCertifier:
         With a :class:`~safemm.climb.ClimbDesign`, the station moves at speed
         (:func:`safemm.climb.climb`) before station steps are tried; None: station steps
         only.
+    fine : sequence of (poles, betas)
+        Faster pole sets of the same law (``HoverDesign.poles``), each certified at its own
+        band levels: where the GP has learned, a narrow band is held by a smaller set, so
+        the band over the set's altitudes grows less with the wind's gradient
+        (``docs/invariant_sets.md``, "Pole sets"). Their roll acceleration leaves ``U``
+        at the wide bands, which the base design's slower poles hold.
     """
 
     kind = "station"
@@ -376,7 +389,7 @@ class StationCertifier:
                  design: HoverDesign | None = None, betas=(0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6),
                  g_splits=(4.5, 5.25, 6.0, 7.0, 9.0, 11.0), residual=None,
                  step_radii=(2.0, 1.4, 1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12, 0.08, 0.05, 0.035,
-                             0.025, 0.015, 0.01), climb=None) -> None:
+                             0.025, 0.015, 0.01), climb=None, fine=FINE) -> None:
         import time
 
         self.system = system
@@ -387,26 +400,41 @@ class StationCertifier:
         res = None if residual is None else np.asarray(residual, float)[[1, 3, 5]]
         d = self.design
         edges = [d.g_lo, *[g for g in g_splits if d.g_lo < g < d.g_hi], d.g_hi]
-        self.designs = [dataclasses.replace(d, g_lo=a, g_hi=b) for a, b in zip(edges, edges[1:])]
-        # per G range: [(beta, set)] in increasing beta
-        self.levels: list[list[tuple[float, InvariantEllipsoid]]] = []
+        mids = [0.5 * (a + b) for a, b in zip(edges, edges[1:])]
+        ranges = sorted([*zip(edges, edges[1:]), *zip(mids, mids[1:])])
+        self.designs = [dataclasses.replace(d, g_lo=a, g_hi=b) for a, b in ranges]
+        # (poles, band levels): the base design's, then the faster ones (HoverDesign checks
+        # each pole set)
+        families = [(d.poles, tuple(betas))] + [
+            (dataclasses.replace(d, poles=tuple(float(p) for p in poles)).poles, tuple(fb))
+            for poles, fb in fine]
+        # per G range: [(beta, set, design)], the base design's levels first, then each
+        # faster pole set's, each in increasing beta (measured: the faster poles tried
+        # first slowed the climbs under constant and gradient winds, docs/invariant_sets.md)
+        self.levels: list[list[tuple[float, InvariantEllipsoid, HoverDesign]]] = []
         self.refused: list[tuple[float, float, str]] = []
         # the reasons of refused boxes, counted by kind (safemm.reasons), for the summary
         self.reasons: dict = {}
         self.timings: list[tuple[float, float, float]] = []
-        for dg in self.designs:
+        for base in self.designs:
             lv = []
-            for beta in sorted(float(b) for b in betas):
-                t0 = time.perf_counter()
-                out = cached_hover(dg, beta, residual=res)
-                self.timings.append((dg.g_lo, beta, time.perf_counter() - t0))
-                reason = out if isinstance(out, str) else self._inputs_reason(out.u_lo, out.u_hi)
-                if reason:
-                    # a wider band needs a larger set: none is tried past the first refusal
-                    self.refused.append((dg.g_lo, beta, reason))
-                    break
-                lv.append((beta, out))
-            self.levels.append(lv)
+            for rank, (poles, fbetas) in enumerate(families):
+                dg = dataclasses.replace(base, poles=poles)
+                for beta in sorted(float(b) for b in fbetas):
+                    if not (np.isfinite(beta) and beta > 0):
+                        raise ValueError(f"band levels must be positive, got {beta!r}")
+                    t0 = time.perf_counter()
+                    out = cached_hover(dg, beta, residual=res)
+                    self.timings.append((dg.g_lo, beta, time.perf_counter() - t0))
+                    reason = (out if isinstance(out, str)
+                              else self._inputs_reason(out.u_lo, out.u_hi))
+                    if reason:
+                        # a wider band needs a larger set: none is tried past the first refusal
+                        self.refused.append((dg.g_lo, beta, reason))
+                        break
+                    lv.append((rank, beta, out, dg))
+            lv.sort(key=lambda e: (e[0], e[1]))
+            self.levels.append([(beta, ell, dg) for _, beta, ell, dg in lv])
         self._verts = np.array(np.meshgrid(*[[0, 1]] * 6, indexing="ij")).reshape(6, -1).T
         # the station steps tried by :meth:`advance` (m), largest first
         self.climb_design = climb
@@ -429,13 +457,18 @@ class StationCertifier:
     @property
     def certified_band(self) -> float:
         """The widest band level certified on every ``|G|`` range (m/s^2), 0 when none."""
-        return min((lv[-1][0] if lv else 0.0) for lv in self.levels)
+        return min(max((b for b, _, _ in lv), default=0.0) for lv in self.levels)
 
     def _levels_for(self, g: float):
+        """``(range, levels)``: the base design of the ``|G|`` range that holds ``g``
+        farthest inside (relative to its width) and its ``[(beta, set, design)]``;
+        ``(None, [])`` outside every range."""
+        best, out = -1.0, (None, [])
         for dg, lv in zip(self.designs, self.levels):
-            if dg.g_lo <= g <= dg.g_hi:
-                return dg, lv
-        return None, []
+            depth = min(g - dg.g_lo, dg.g_hi - g) / (dg.g_hi - dg.g_lo)
+            if depth >= 0 and depth > best:
+                best, out = depth, (dg, lv)
+        return out
 
     @staticmethod
     def station_set(law: HoverLaw, ell: InvariantEllipsoid, scale: float = 1.0):
@@ -470,13 +503,21 @@ class StationCertifier:
                           f"[{self.design.g_lo:g}, {self.design.g_hi:g}]")
         if not levels:
             return None, f"no band level is certified for |G| in [{dg.g_lo:g}, {dg.g_hi:g}]"
-        for beta, ell in levels:
+        rank = 0  # the reason kept is that of the set that passed the most checks
+
+        def keep(reason: str, r: int) -> None:
+            nonlocal why, rank
+            if r >= rank:
+                why, rank = reason, r
+
+        for beta, ell, dgl in levels:
             for scale, u_lo, u_hi in [(1.0, ell.u_lo, ell.u_hi), *ell.grown]:
                 if self._inputs_reason(u_lo, u_hi):
-                    why = "no certified set that holds the box keeps the inputs in U"
+                    keep("no certified set that holds the box keeps the inputs in U", 1)
                     break
-                cert, why, stop = self._at(bound, lo, hi, station, ff0, dg, beta, ell, scale,
-                                           levels)
+                cert, reason, stop = self._at(bound, lo, hi, station, ff0, dgl, beta, ell,
+                                              scale, levels)
+                keep(reason, 2 if "does not fit" in reason else 3)
                 if cert is not None:
                     return cert, ""
                 if stop:

@@ -61,6 +61,9 @@ class Decision:
     """The safety law the plan's :data:`SAFETY` entries stand for this step."""
     voided: str | None = None
     """Why no certificate is in force, when :meth:`SafeController.void` dropped it."""
+    held: str | None = None
+    """When this step's certified plan only holds the vehicle where it is (a climb at rest
+    that does not accelerate): why no move nearer the goal was certified."""
 
 
 class SafeController:
@@ -90,6 +93,8 @@ class SafeController:
         # and why it was dropped
         self._held_law = None
         self.voided: str | None = None
+        # why the last station step's climb only holds (Decision.held)
+        self._held_why: str | None = None
         # steps the law of the certificate in force (or held) has been applied
         self._law_steps = 0
 
@@ -183,9 +188,11 @@ class SafeController:
             self._law_steps += 1
         if first is SAFETY and getattr(law, "hold", "step") == "step":
             action = law(x)
+        held = self._held_why if result is not None and mode == "explore" else None
         return Decision(mode, action, list(self.plan), result, tuple(tried),
                         time.perf_counter() - t0, tuple(events), self.certificate, offset,
-                        law=law, voided=self.voided if self.certificate is None else None)
+                        law=law, voided=self.voided if self.certificate is None else None,
+                        held=held)
 
     def _station_step(self, x, bound) -> PlanResult | None:
         """With moving stations (:meth:`safemm.hover.StationCertifier.advance`): the
@@ -200,6 +207,7 @@ class SafeController:
         if here is None:
             here = (float(x[0]), float(x[2]))
         cert = None
+        self._held_why = None
         if getattr(self.planner.certifier, "climb_design", None) is not None:
             if hasattr(law, "reference"):
                 p, v = law.reference(self._law_steps * self.planner.h)
@@ -209,8 +217,11 @@ class SafeController:
                 p, v = np.array([x[0], x[2]], float), np.zeros(2)
             from safemm import climb
 
-            cert, _ = climb.climb(self.planner.certifier, bound, x, p, v, self.planner.goal,
-                                  self.planner.h)
+            cert, note = climb.climb(self.planner.certifier, bound, x, p, v,
+                                     self.planner.goal, self.planner.h)
+            legs = getattr(getattr(cert, "controller", None), "legs", ())
+            if legs and not np.any(legs[0].a) and not np.any(legs[0].v0):
+                self._held_why = note or "the climb nearest the goal holds"
         if cert is None:
             cert, _ = advance(bound, x, here, self.planner.goal,
                               held=self.certificate is not None)
@@ -753,7 +764,7 @@ def _run(scn, loggers, steps, plant, frames, progress, on_step) -> dict:
                     revision = gp.revision_
                 rec = dataclasses.replace(rec, bound_time_s=time.perf_counter() - t_bound)
                 records.append(_Tally.of(rec, _fallback_reason(ep, rec, dec, seen),
-                                         _fallback_why(ep, rec, dec, seen)))
+                                         _fallback_why(ep, rec, dec, seen), dec.held))
                 for lg in loggers:
                     lg.log_step(rec, snap)
                 if on_step is not None:
@@ -985,14 +996,16 @@ class _Tally:
     """Why a fallback step had no certified return (:func:`_fallback_reason`)."""
     fallback_why: str | None = None
     """Why a step fell back (:func:`_fallback_why`)."""
+    held_why: str | None = None
+    """Why a step's certified plan only holds the vehicle (:attr:`Decision.held`)."""
 
     @classmethod
     def of(cls, rec: StepRecord, fallback_reason: str | None = None,
-           fallback_why: str | None = None) -> _Tally:
+           fallback_why: str | None = None, held_why: str | None = None) -> _Tally:
         return cls(rec.k, rec.mode, rec.solver_status, rec.solve_time_s, rec.bound_time_s,
                    rec.unsafe_hit, rec.band_violation, rec.return_certified,
                    rec.containment_checked, rec.contained, np.array(rec.x_next, float),
-                   fallback_reason, fallback_why)
+                   fallback_reason, fallback_why, held_why)
 
 
 def _count(values) -> dict:
@@ -1004,6 +1017,8 @@ def _count(values) -> dict:
 
 
 def _summary(ep: Episode, records: list[_Tally], *, reached: bool, interrupted: bool) -> dict:
+    from safemm.reasons import kind
+
     solve = [r.solve_time_s for r in records if r.solver_status != "committed"]
     modes = {m: sum(r.mode == m for r in records) for m in ("goal", "explore", "fallback")}
     first_goal = next((r.k for r in records if r.mode == "goal"), None)
@@ -1032,6 +1047,11 @@ def _summary(ep: Episode, records: list[_Tally], *, reached: bool, interrupted: 
         "uncertified_fallback_reasons": _count(r.fallback_reason for r in records),
         # why every fallback step fell back (certified return or not), counted by kind
         "fallback_reasons": _count(r.fallback_why for r in records),
+        # explore steps whose certified plan only holds the vehicle (a climb at rest that
+        # does not accelerate), and why no move nearer the goal was certified, by kind
+        "held_steps": sum(r.held_why is not None for r in records),
+        "held_reasons": _count(None if r.held_why is None else kind(r.held_why)
+                               for r in records),
         # steps ending outside the safe box X_s (a certified return may leave it; an
         # uncertified one leaving it is the safety net failing to hold)
         "outside_safe_steps": sum(not ep.info.safe.contains(r.x_next) for r in records),

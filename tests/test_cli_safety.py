@@ -162,3 +162,12 @@ def test_summary_table_is_readable_and_honest():
     assert len(lines) == 9 and len(starts) == 1  # one aligned value column
     assert "NO (2 unsafe entries)" in table and "3 / 30 / 7" in table
     assert "12.3 / 50.0 / 100.0 ms" in table and "7 steps" in table
+
+
+def test_the_summary_line_says_why_a_run_only_held():
+    base = {"scenario": "q", "plant": "ode", "safe": True, "steps": 100, "unsafe_entries": 0,
+            "held_steps": 96, "held_reasons": {"the climb nearest the goal was refused: x": 90,
+                                               "the climb nearest the goal holds": 6}}
+    line = summary_line({**base, "reached_goal": False})
+    assert "held its station on 96 steps, why: the climb nearest the goal was refused: x (90 steps)" in line
+    assert "held its station" not in summary_line({**base, "reached_goal": True})

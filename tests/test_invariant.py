@@ -127,6 +127,31 @@ def test_monte_carlo_oracle_never_leaves_the_certified_set(ellipsoid):
     assert worst <= 1.0 + 1e-7, f"left the set: V = {worst}"
 
 
+def test_monte_carlo_oracle_never_leaves_a_set_of_the_faster_poles():
+    """The faster pole set of ``safemm.hover.FINE`` on a range between two cuts (where
+    :class:`~safemm.hover.StationCertifier` certifies again): 2,000 trajectories for 2 s,
+    none leaves; its set is lower than the base design's at the same band."""
+    import dataclasses
+
+    from safemm.hover import FINE, StationCertifier
+
+    poles, betas = FINE[0]
+    fine = HoverDesign(poles=poles, g_lo=4.875, g_hi=5.625)
+    beta = max(betas)
+    ell = certify_hover(fine, beta, residual=[1e-4, 1e-4, 1e-4])
+    assert isinstance(ell, InvariantEllipsoid), ell
+    assert ell.u_lo[0] > 0.0 and np.all(np.abs([ell.u_lo[1], ell.u_hi[1]]) < 2 * np.pi)
+    worst = _oracle(ell, fine, (1.6, 4.8), 2000, 2.0, seed=11)
+    assert worst <= 1.0 + 1e-7, f"left the set: V = {worst}"
+    base = dataclasses.replace(fine, poles=HoverDesign().poles)
+    ell_base = certify_hover(base, beta, residual=[1e-4, 1e-4, 1e-4])
+    heights = []
+    for d, e in ((fine, ell), (base, ell_base)):
+        _, lo, hi = StationCertifier.station_set(hover_law((0.0, 0.5), (1.6, 4.8), d, U), e)
+        heights.append(hi[2] - lo[2])
+    assert heights[0] < 0.7 * heights[1], heights
+
+
 def test_monte_carlo_oracle_can_fail():
     """The same oracle under three times the certified band does see trajectories leave:
     it is not blind."""
@@ -231,6 +256,32 @@ def stations():
                   np.array([3.0, np.inf, 20.0, np.inf, np.inf, np.inf])),)
     return StationCertifier(make_system("quadrotor"), U, unsafe, None,
                             design=HoverDesign(), betas=(0.2, 0.3))
+
+
+def test_every_g_lies_well_inside_a_certified_range_and_narrow_bands_get_the_faster_poles(
+        stations):
+    """The ranges of ``|G|`` overlap (the cuts' ranges and those from middle to middle):
+    every ``|G|`` of the design but its ends lies at least 0.125 m/s^2 inside one (the
+    range chosen), so a station at a cut keeps its set when its feed-forward moves ``|G|``
+    a little. Each range has the base design's levels, then the faster poles', each
+    rising in band."""
+    from safemm.hover import FINE
+
+    d = stations.design
+    for g in np.linspace(d.g_lo + 0.125, d.g_hi - 0.125, 400):
+        dg, levels = stations._levels_for(g)
+        assert dg is not None and levels, g
+        assert min(g - dg.g_lo, dg.g_hi - g) >= 0.125 - 1e-9, (g, dg)
+    assert stations._levels_for(d.g_hi + 0.1) == (None, [])
+    fine = tuple(float(p) for p in FINE[0][0])
+    for lv in stations.levels:
+        poles = [e[2].poles for e in lv]
+        k = poles.index(fine)
+        assert set(poles[:k]) == {d.poles} and set(poles[k:]) == {fine}
+        for part in (lv[:k], lv[k:]):
+            assert [b for b, _, _ in part] == sorted(b for b, _, _ in part)
+        assert lv[k][0] == min(FINE[0][1])
+    assert stations.certified_band == 0.3
 
 
 def test_station_certificates_follow_the_band_and_the_obstacles(stations):

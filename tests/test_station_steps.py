@@ -118,6 +118,45 @@ def test_a_refused_climb_falls_back_on_the_certified_brake_and_hold(braking):
     assert abs(recs[-1].x_next[3]) < 0.1  # at rest at the end
 
 
+@pytest.fixture(scope="module")
+def holding(tmp_path_factory):
+    """Climbs whose every acceleration is refused: only the rest candidate is certified,
+    so each climb holds the vehicle where it is."""
+    real_carried, real_chain = climb_module._chain_carried, climb_module._chain
+
+    def refused(real):
+        def chain(sc, bound, x, p0, v0, a, h, brakes):
+            if np.any(a):
+                return None, "the test refuses every acceleration"
+            return real(sc, bound, x, p0, v0, a, h, brakes)
+        return chain
+
+    return _logged("quad_paper", True, tmp_path_factory,
+                   [(climb_module, "_chain_carried", refused(real_carried)),
+                    (climb_module, "_chain", refused(real_chain))])
+
+
+def test_a_run_that_only_holds_says_why_in_its_summary(holding):
+    """Certified on every step but standing still: the summary counts the steps that only
+    hold, with why the climb nearest the goal was refused, and its one line says so."""
+    from safemm.cli import summary_line
+
+    scn, s, recs, _, _, _ = holding
+    assert not s["interrupted"] and s["safe"] is True
+    assert all(r.return_certified for r in recs[1:])
+    held = [r for r in recs if r.mode == "explore"]
+    assert len(held) >= STEPS - 2
+    assert s["held_steps"] == len(held)
+    assert s["held_reasons"] == {
+        "the climb nearest the goal was refused: the test refuses every acceleration":
+            len(held)}
+    line = summary_line(s)
+    assert "did not reach the goal" in line
+    assert (f"held its station on {len(held)} steps, why: the climb nearest the goal was "
+            "refused: the test refuses every acceleration") in line
+    assert abs(recs[-1].x_next[2] - scn.x0[2]) < 0.1
+
+
 def test_stations_climb_with_a_certified_return_on_every_step(run):
     scn, s, recs, laws, _, _ = run
     assert not s["interrupted"] and "error" not in s
