@@ -558,7 +558,7 @@ class StationCertifier:
         need = max(c * dw[0] + s * dw[1], s * dw[0] + c * dw[1])
         if need > beta:
             return None, (f"the band over the set needs {need:.3g} m/s^2 (certified up to "
-                          f"{levels[-1][0]:g})"), True
+                          f"{max(b for b, _, _ in levels):g})"), True
         if self.region is not None and not (np.all(slo >= self.region.lo)
                                             and np.all(shi <= self.region.hi)):
             return None, "the station's set leaves the region of the GP's domain", True

@@ -151,6 +151,8 @@ class SafeController:
                 else:
                     text = res.certificate.controller.station_text
                     events.append(text if text.startswith("climb") else f"station step to {text}")
+                    if self._held_why:
+                        events.append(f"holding: {self._held_why}")
                 tried.append(res)
                 if res.feasible:
                     # line 9 (a station step's plan has no actions: its law from now on)

@@ -155,6 +155,8 @@ def test_a_run_that_only_holds_says_why_in_its_summary(holding):
     assert (f"held its station on {len(held)} steps, why: the climb nearest the goal was "
             "refused: the test refuses every acceleration") in line
     assert abs(recs[-1].x_next[2] - scn.x0[2]) < 0.1
+    assert all("holding: the climb nearest the goal was refused: the test refuses every "
+               "acceleration" in r.events for r in held)
 
 
 def test_stations_climb_with_a_certified_return_on_every_step(run):
