@@ -52,8 +52,7 @@ import numpy as np
 
 from safemm.box import Box
 from safemm.certify import ReturnCertificate
-from safemm.hover import HoverDesign, HoverLaw, hover_law
-from safemm.reach import intersects_any
+from safemm.hover import HoverDesign, HoverLaw, band_need, hover_law
 
 __all__ = ["ClimbDesign", "Leg", "TrackingLaw", "climb", "set_inside"]
 
@@ -408,9 +407,7 @@ class _Chain:
         if not dg.g_lo <= leg.law.big_g <= dg.g_hi:
             return None, (f"|G| = {leg.law.big_g:.3g} m/s^2 of the leg leaves the certified "
                           f"[{dg.g_lo:g}, {dg.g_hi:g}]"), 0.0
-        c, s = abs(np.cos(leg.law.trim)), abs(np.sin(leg.law.trim))
-        dw = np.maximum(np.abs(wlo - ff), np.abs(whi - ff))
-        need = max(c * dw[0] + s * dw[1], s * dw[0] + c * dw[1])
+        need = band_need(leg.law.trim, wlo, whi, ff)
         if need > beta:
             return None, f"the band over the leg's set needs {need:.3g} m/s^2", float(need)
         if holds is not None:
@@ -418,11 +415,9 @@ class _Chain:
                 return None, "the leg's set does not hold the state", None
         elif after is not None and not set_inside(after, leg, t0):
             return None, "the set of the leg before does not fit in this leg's set", None
-        if sc.region is not None and not (np.all(lo >= sc.region.lo)
-                                          and np.all(hi <= sc.region.hi)):
-            return None, "the leg's set leaves the region of the GP's domain", np.inf
-        if intersects_any(lo[None], hi[None], sc.unsafe)[0]:
-            return None, "the leg's set meets an unsafe box", np.inf
+        why = sc.clearance(lo, hi, "the leg's set")
+        if why:
+            return None, why, np.inf
         return Leg(t0, t1, p0, v0, a, leg.law, ell, scale, beta, float(need)), "", None
 
 
@@ -502,7 +497,6 @@ def _chain_carried(sc, bound, x, p0, v0, a, h, brakes):
         return None, (f"|G| = {g0:.3g} m/s^2 at the reference lies outside the certified "
                       f"[{sc.design.g_lo:g}, {sc.design.g_hi:g}]")
     trim = hover_law((0.0, 0.0), ff, dg, sc.input_box).trim  # the poles do not move it
-    c, s = np.cos(trim), np.sin(trim)
     why = f"no band level is certified for |G| in [{dg.g_lo:g}, {dg.g_hi:g}]"
     plans = [_plan(p0, v0, a, h, b)[0] for b in brakes]
     for beta, ell, dgl in levels:
@@ -521,7 +515,7 @@ def _chain_carried(sc, bound, x, p0, v0, a, h, brakes):
                 for piece in plan:
                     key = (piece[0], piece[1], *piece[2], *piece[3], *piece[4])
                     if key not in seen:
-                        seen[key] = _carried_leg(sc, bound, ff, (c, s), piece, law, ell, scale,
+                        seen[key] = _carried_leg(sc, bound, ff, trim, piece, law, ell, scale,
                                                  beta)
                     leg, bad, over = seen[key]
                     if leg is None:
@@ -538,28 +532,25 @@ def _chain_carried(sc, bound, x, p0, v0, a, h, brakes):
     return None, why
 
 
-def _carried_leg(sc, bound, ff, cs, piece, law, ell, scale, beta):
+def _carried_leg(sc, bound, ff, trim, piece, law, ell, scale, beta):
     """One leg ``piece = (t0, t1, p, v, acc)`` of a carried chain: ``(leg, "", False)``, or
     ``(None, reason, over)`` with ``over`` when the band and the acceleration exceed the
     level (a larger set would only widen the band)."""
-    c, s = cs
     t0, t1, p, v, acc = piece
-    lat, ax = abs(c * acc[0] + s * acc[1]), abs(-s * acc[0] + c * acc[1])
-    if max(lat, ax) > beta:
-        return None, f"the reference's acceleration alone needs {max(lat, ax):.3g} m/s^2", True
+    alone = band_need(trim, ff, ff, ff, acc)  # no band: before any band query
+    if alone > beta:
+        return None, f"the reference's acceleration alone needs {alone:.3g} m/s^2", True
     leg = Leg(t0, t1, p, v, acc, law, ell, scale, beta, 0.0)
     lo, hi = leg.box(t0, t1 if np.isfinite(t1) else t0)
     blo, bhi = bound(lo, hi)
     if not np.all(np.isfinite(blo) & np.isfinite(bhi)):
         return None, "the GP has no bound over the leg's altitudes", False
-    dw = np.maximum(np.abs(blo - ff), np.abs(bhi - ff))
-    need = max(lat + abs(c) * dw[0] + abs(s) * dw[1], ax + abs(s) * dw[0] + abs(c) * dw[1])
+    need = band_need(trim, blo, bhi, ff, acc)
     if need > beta:
         return None, f"the band and the reference's acceleration need {need:.3g} m/s^2", True
-    if sc.region is not None and not (np.all(lo >= sc.region.lo) and np.all(hi <= sc.region.hi)):
-        return None, "the set leaves the region of the GP's domain", False
-    if intersects_any(lo[None], hi[None], sc.unsafe)[0]:
-        return None, "the set meets an unsafe box", False
+    why = sc.clearance(lo, hi, "the set")
+    if why:
+        return None, why, False
     return Leg(t0, t1, p, v, acc, law, ell, scale, beta, float(need)), "", False
 
 

@@ -51,7 +51,8 @@ from safemm.interval import NUMPY_OPS
 from safemm.invariant import InvariantEllipsoid, invariant_ellipsoid
 from safemm.reach import intersects_any
 
-__all__ = ["FINE", "HoverDesign", "HoverLaw", "NormalisedHover", "StationCertifier", "hover_law"]
+__all__ = ["FINE", "HoverDesign", "HoverLaw", "NormalisedHover", "StationCertifier", "band_need",
+           "hover_law"]
 
 FINE = (((2.25, 3.0, 3.75, 4.5, 6.0, 8.0), (0.05, 0.1, 0.15, 0.2, 0.25, 0.3)),)
 """The faster pole sets :class:`StationCertifier` certifies beside the base design, each
@@ -287,6 +288,18 @@ class HoverLaw:
         return np.stack([np.clip(u1, lo[0], hi[0]), np.clip(u2, lo[1], hi[1])], axis=1)
 
 
+def band_need(trim: float, wlo, whi, ff, acc=(0.0, 0.0)) -> float:
+    """The band over a set in the hover frame of the trim ``trim`` (m/s^2), which must lie
+    within the set's level: with the wind in ``[wlo, whi]`` and the feed-forward ``ff``,
+    ``dw = max(|wlo - ff|, |whi - ff|)`` per channel and ``|d_b| <= |c a_1 + s a_2| +
+    |c| dw_1 + |s| dw_2`` (``d_a`` alike), ``acc`` the reference's acceleration when it
+    is carried as a disturbance (:func:`safemm.climb._chain_carried`; else zero)."""
+    c, s = np.cos(trim), np.sin(trim)
+    dw = np.maximum(np.abs(np.asarray(wlo) - ff), np.abs(np.asarray(whi) - ff))
+    lat, ax = abs(c * acc[0] + s * acc[1]), abs(-s * acc[0] + c * acc[1])
+    return float(max(lat + abs(c) * dw[0] + abs(s) * dw[1], ax + abs(s) * dw[0] + abs(c) * dw[1]))
+
+
 def hover_law(station, wind_ff, design: HoverDesign, input_box: Box) -> HoverLaw:
     """A :class:`HoverLaw` (its numbers as plain floats)."""
     return HoverLaw((float(station[0]), float(station[1])),
@@ -408,6 +421,10 @@ class StationCertifier:
         families = [(d.poles, tuple(betas))] + [
             (dataclasses.replace(d, poles=tuple(float(p) for p in poles)).poles, tuple(fb))
             for poles, fb in fine]
+        for _, fb in families:
+            for beta in fb:
+                if not (np.isfinite(beta) and beta > 0):
+                    raise ValueError(f"band levels must be positive, got {beta!r}")
         # per G range: [(beta, set, design)], the base design's levels first, then each
         # faster pole set's, each in increasing beta (measured: the faster poles tried
         # first slowed the climbs under constant and gradient winds, docs/invariant_sets.md)
@@ -421,8 +438,6 @@ class StationCertifier:
             for rank, (poles, fbetas) in enumerate(families):
                 dg = dataclasses.replace(base, poles=poles)
                 for beta in sorted(float(b) for b in fbetas):
-                    if not (np.isfinite(beta) and beta > 0):
-                        raise ValueError(f"band levels must be positive, got {beta!r}")
                     t0 = time.perf_counter()
                     out = cached_hover(dg, beta, residual=res)
                     self.timings.append((dg.g_lo, beta, time.perf_counter() - t0))
@@ -458,6 +473,17 @@ class StationCertifier:
     def certified_band(self) -> float:
         """The widest band level certified on every ``|G|`` range (m/s^2), 0 when none."""
         return min(max((b for b, _, _ in lv), default=0.0) for lv in self.levels)
+
+    def clearance(self, lo, hi, what: str) -> str:
+        """Why the box ``[lo, hi]`` holding ``what`` (a set, in words) may not be a return
+        set: it leaves the region of the GP's domain, or meets an unsafe box; ``""`` when
+        neither."""
+        if self.region is not None and not (np.all(lo >= self.region.lo)
+                                            and np.all(hi <= self.region.hi)):
+            return f"{what} leaves the region of the GP's domain"
+        if intersects_any(np.asarray(lo)[None], np.asarray(hi)[None], self.unsafe)[0]:
+            return f"{what} meets an unsafe box"
+        return ""
 
     def _levels_for(self, g: float):
         """``(range, levels)``: the base design of the ``|G|`` range that holds ``g``
@@ -553,17 +579,13 @@ class StationCertifier:
         if not dg.g_lo <= law.big_g <= dg.g_hi:
             return None, (f"|G| = {law.big_g:.3g} m/s^2 leaves the certified "
                           f"[{dg.g_lo:g}, {dg.g_hi:g}]"), True
-        c, s = abs(np.cos(law.trim)), abs(np.sin(law.trim))
-        dw = np.maximum(np.abs(wlo - ff), np.abs(whi - ff))
-        need = max(c * dw[0] + s * dw[1], s * dw[0] + c * dw[1])
+        need = band_need(law.trim, wlo, whi, ff)
         if need > beta:
             return None, (f"the band over the set needs {need:.3g} m/s^2 (certified up to "
                           f"{max(b for b, _, _ in levels):g})"), True
-        if self.region is not None and not (np.all(slo >= self.region.lo)
-                                            and np.all(shi <= self.region.hi)):
-            return None, "the station's set leaves the region of the GP's domain", True
-        if intersects_any(slo[None], shi[None], self.unsafe)[0]:
-            return None, "the station's set meets an unsafe box", True
+        why = self.clearance(slo, shi, "the station's set")
+        if why:
+            return None, why, True
         cert = ReturnCertificate(True, "", np.zeros(1), slo[None], shi[None],
                                  np.zeros((0, 6)), np.zeros((0, 6)), Box(slo, shi),
                                  controller=law)
