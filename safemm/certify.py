@@ -169,6 +169,10 @@ class ReturnCertifier:
         Longest return considered (s); a box that needs longer is not certified.
     """
 
+    COMPILED = True
+    """Whether a generated law's closed loop runs compiled (:mod:`safemm._certify_kernel`;
+    the same bounds as the numpy path, which serves every other law)."""
+
     def __init__(self, system, safety, unsafe, safe: Box, *, residual=None, tau: float = 0.05,
                  t_max: float = 10.0, coordinates: str = "law") -> None:
         self.system = system
@@ -200,6 +204,7 @@ class ReturnCertifier:
             raise ValueError(f"coordinates must be 'law' or 'identity', got {coordinates!r}")
         self.coordinates = coordinates
         self._inv: list = []
+        self._compiled = None
         self._last_seeded = None
         self.reasons: dict = {}
         """Reasons of the boxes not certified so far, counted by kind
@@ -319,6 +324,10 @@ class ReturnCertifier:
         self.Va = np.abs(v)
         self.Ta = np.abs(t)
         self.u_lo, self.u_hi = self.system.input_box.lo, self.system.input_box.hi
+        from safemm._certify_kernel import compiled_loop
+
+        # a generated law's closed loop, compiled (same bounds; safemm._certify_kernel)
+        self._compiled = compiled_loop(self) if self.COMPILED else None
 
     def _jac(self, xlo, xhi, wlo, whi):
         """Interval Jacobians of the closed loop over boxes: ``((Jx_lo, Jx_hi), (Jw_lo,
@@ -411,6 +420,10 @@ class ReturnCertifier:
         xlo, xhi = self._x_box(zlo, zhi)
         gi = list(self.system.gp_inputs)
         wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(xlo[:, gi], xhi[:, gi]))
+        got = None if self._compiled is None else self._compiled.linearised(
+            *(np.ascontiguousarray(v, float) for v in (zlo, zhi, wlo, whi, xlo, xhi)))
+        if got is not None:
+            return (xlo, xhi, wlo, whi, *got)
         jac = self._jac_z_open(zlo, zhi, wlo, whi)
         if jac is not None:
             valid = np.ones(len(zlo), bool)
@@ -434,6 +447,10 @@ class ReturnCertifier:
         """Verified face slopes. Returns ``(a_star, b_star, E_lo, E_hi, x_lo, x_hi, ok)``:
         lower bounds of ``G_i`` on the lower faces swept with slopes ``a`` and upper bounds
         on the upper faces swept with ``b``, over the enclosure ``E`` they imply."""
+        if self._compiled is not None:
+            got = self._compiled.slopes(bound, zlo, zhi, a, b, tau, PAD)
+            if got is not None:
+                return got
         e_lo = zlo + tau * np.minimum(a, 0.0)
         e_hi = zhi + tau * np.maximum(b, 0.0)
         xlo, xhi, wlo, whi, valid, jgc, jgr, jwc, jwr, res = self._linearised(bound, e_lo, e_hi)
