@@ -45,7 +45,7 @@ HALF_PI = 0.5 * np.pi
 # the interpreter's operation codes
 (I_INPUT, I_CONST, I_OUTPUT, I_ASSIGN, I_NEG, I_TWICE, I_SQ, I_INV, I_ADD, I_SUB, I_MUL,
  I_DIV, I_SIN, I_COS, I_TAN, I_TANH, I_SQRT, I_EXP, I_LOG, I_ATAN, I_FABS, I_SIGN, I_FMIN,
- I_FMAX, I_LT, I_LE, I_NOT, I_IFZ) = range(28)
+ I_FMAX, I_LT, I_LE, I_NOT, I_IFZ, I_SOFTCLIP, I_SSAT, I_IFELSE) = range(31)
 
 _CODES = {
     ca.OP_INPUT: I_INPUT, ca.OP_CONST: I_CONST, ca.OP_OUTPUT: I_OUTPUT,
@@ -62,6 +62,8 @@ SUPPORTED = frozenset(_CODES)
 
 # status of a kernel call
 OK, RAISES = 0, 1
+# the law: an AutoLaw written out (its affine map and soft clip), or traced to tapes
+MODE_AUTO, MODE_TRACED = 0, 1
 
 _J = dict(cache=True, error_model="numpy", nogil=True)
 
@@ -133,6 +135,21 @@ def _soft_clip(v, lim, knee):
 
 
 @njit(**_J)
+def _ssat(v, lo_lim, hi_lim):
+    """:meth:`safemm.interval._NumpyOps.ssat` on a number."""
+    if v >= 0:
+        return hi_lim * math.tanh(v / hi_lim)
+    return -lo_lim * math.tanh(v / -lo_lim)
+
+
+@njit(**_J)
+def _ssat_slope(v, lo_lim, hi_lim):
+    r = hi_lim if v >= 0 else -lo_lim
+    t = math.tanh(v / r)
+    return 1.0 - t * t
+
+
+@njit(**_J)
 def _soft_clip_slope(v, lim, knee):
     a = abs(v)
     t = math.tanh(_mx(a - knee, 0.0) / (lim - knee))
@@ -156,14 +173,15 @@ def _centre(o, lo, hi, glo, ghi, rad, V):
 
 
 @njit(**_J)
-def _dual_tape(code, out, a0, a1, cst, src, sg_lo, sg_hi, src_c, rad, V, centred,
+def _dual_tape(tp, src, sg_lo, sg_hi, src_c, rad, V, centred,
                reg, g_lo, g_hi, kind, has_c, t_lo, t_hi, res, res_glo, res_ghi):
-    """Run the tape on Dual sources (``src`` ``(S, 3)``: lo, hi, c; ``sg_lo, sg_hi``
+    """Run the tape ``tp`` (:func:`_encode`, :func:`trace`) on Dual sources (``src`` ``(S, 3)``: lo, hi, c; ``sg_lo, sg_hi``
     ``(S, V)``; ``src_c`` whether each carries a centre) into the outputs ``res`` ``(n,
     2)`` and ``res_glo, res_ghi`` ``(n, V)``. ``centred``: the variables carry radii
     ``rad`` (:func:`safemm.interval.affine_variables`), else none
     (:func:`safemm.interval.variables`). Returns :data:`OK`, or :data:`RAISES` where the
     numpy path raises."""
+    code, out, a0, a1, a2, cst, cst2 = tp
     for k in range(code.shape[0]):
         op = code[k]
         o = out[k]
@@ -210,11 +228,12 @@ def _dual_tape(code, out, a0, a1, cst, src, sg_lo, sg_hi, src_c, rad, V, centred
             if st != OK:
                 return st
             continue
-        if op == I_IFZ:
+        if op == I_IFZ or op == I_IFELSE:
             y = a1[k]
-            if kind[x] == 0 and kind[y] == 0:
-                return RAISES
-            _select(x, y, reg, g_lo, g_hi, kind, has_c, t_lo, t_hi, V, o)
+            z = a2[k] if op == I_IFELSE else -1
+            if kind[x] == 0 and kind[y] == 0 and (z < 0 or kind[z] == 0):
+                return RAISES  # no Dual among the operands: the numpy path fails
+            _select(x, y, z, reg, g_lo, g_hi, kind, t_lo, t_hi, V, o, has_c)
             continue
         if kind[x] == 0:
             v = reg[x, 0]
@@ -235,7 +254,8 @@ def _dual_tape(code, out, a0, a1, cst, src, sg_lo, sg_hi, src_c, rad, V, centred
             reg[o, 0] = reg[o, 1] = reg[o, 2] = v
             kind[o], has_c[o] = 0, False
             continue
-        st = _unary(op, x, reg, g_lo, g_hi, has_c, t_lo, t_hi, rad, V, centred, o, kind)
+        st = _unary(op, x, reg, g_lo, g_hi, has_c, t_lo, t_hi, rad, V, centred, o, kind,
+                    cst[k], cst2[k])
         if st != OK:
             return st
     return OK
@@ -250,8 +270,9 @@ def _put(o, lo, hi, c, hc, t_lo, t_hi, reg, g_lo, g_hi, kind, has_c, V):
 
 
 @njit(**_J)
-def _unary(op, x, reg, g_lo, g_hi, has_c, t_lo, t_hi, rad, V, centred, o, kind):
-    """A unary operation on the Dual in register ``x`` into ``o``."""
+def _unary(op, x, reg, g_lo, g_hi, has_c, t_lo, t_hi, rad, V, centred, o, kind, k1, k2):
+    """A unary operation on the Dual in register ``x`` into ``o`` (``k1, k2``: the
+    constants of ``soft_clip`` and ``ssat``)."""
     lo, hi, c = reg[x, 0], reg[x, 1], reg[x, 2]
     hc = has_c[x]
     if op == I_ASSIGN:
@@ -335,6 +356,18 @@ def _unary(op, x, reg, g_lo, g_hi, has_c, t_lo, t_hi, rad, V, centred, o, kind):
         dlo = 1.0 if lo >= 0 else -1.0
         dhi = -1.0 if hi <= 0 else 1.0
         pc = abs(c)
+    elif op == I_SOFTCLIP:  # DUAL_OPS.soft_clip(a, lim = k1, knee = k2)
+        nlo, nhi = _soft_clip(lo, k1, k2), _soft_clip(hi, k1, k2)
+        s_lo, s_hi = _soft_clip_slope(lo, k1, k2), _soft_clip_slope(hi, k1, k2)
+        dhi = 1.0 if (hi >= -k2 and lo <= k2) else _mx(s_lo, s_hi)
+        dlo = _mn(s_lo, s_hi)
+        pc = _soft_clip(c, k1, k2)
+    elif op == I_SSAT:  # DUAL_OPS.ssat(a, lo_lim = k1, hi_lim = k2)
+        nlo, nhi = _ssat(lo, k1, k2), _ssat(hi, k1, k2)
+        s_lo, s_hi = _ssat_slope(lo, k1, k2), _ssat_slope(hi, k1, k2)
+        dlo = _mn(s_lo, s_hi)
+        dhi = 1.0 if (lo <= 0 and hi >= 0) else _mx(s_lo, s_hi)
+        pc = _ssat(c, k1, k2)
     else:
         return RAISES
     for j in range(V):
@@ -521,34 +554,40 @@ def _binary(op, x, y, reg, g_lo, g_hi, kind, has_c, t_lo, t_hi, rad, V, centred,
 
 
 @njit(**_J)
-def _select(x, y, reg, g_lo, g_hi, kind, has_c, t_lo, t_hi, V, o):
-    """``if_else_zero(x, y)``: :func:`safemm.interval._dual_select` of ``y`` and 0."""
+def _select(x, y, z, reg, g_lo, g_hi, kind, t_lo, t_hi, V, o, has_c):
+    """``if_else(x, y, z)``, or ``if_else_zero(x, y)`` for ``z < 0``:
+    :func:`safemm.interval._dual_select` of ``y`` and ``z`` (constants as Duals of zero
+    gradient)."""
     one = reg[x, 0] >= 1.0
     zero = reg[x, 1] <= 0.0
     ylo, yhi = reg[y, 0], reg[y, 1]
+    zlo, zhi = (reg[z, 0], reg[z, 1]) if z >= 0 else (0.0, 0.0)
     if one:
         lo, hi = ylo, yhi
     elif zero:
-        lo, hi = 0.0, 0.0
+        lo, hi = zlo, zhi
     else:
-        lo, hi = _mn(ylo, 0.0), _mx(yhi, 0.0)
+        lo, hi = _mn(ylo, zlo), _mx(yhi, zhi)
     jump = 0.0 if (one or zero) else JUMP
     for j in range(V):
         gl = g_lo[y, j] if kind[y] == 1 else 0.0
         gh = g_hi[y, j] if kind[y] == 1 else 0.0
+        zgl = g_lo[z, j] if (z >= 0 and kind[z] == 1) else 0.0
+        zgh = g_hi[z, j] if (z >= 0 and kind[z] == 1) else 0.0
         if one:
             t_lo[j], t_hi[j] = gl, gh
         elif zero:
-            t_lo[j], t_hi[j] = 0.0, 0.0
+            t_lo[j], t_hi[j] = zgl, zgh
         else:
-            t_lo[j], t_hi[j] = _mn(gl, 0.0) - jump, _mx(gh, 0.0) + jump
+            t_lo[j], t_hi[j] = _mn(gl, zgl) - jump, _mx(gh, zgh) + jump
     _put(o, lo, hi, 0.0, False, t_lo, t_hi, reg, g_lo, g_hi, kind, has_c, V)
 
 
 @njit(**_J)
-def _point_tape(code, out, a0, a1, cst, src, reg, res):
+def _point_tape(tp, src, reg, res):
     """The tape on numbers (:data:`safemm.interval.NUMPY_OPS`): ``src`` ``(S,)`` into
     ``res`` ``(n,)``."""
+    code, out, a0, a1, a2, cst, cst2 = tp
     for k in range(code.shape[0]):
         op = code[k]
         o = out[k]
@@ -610,8 +649,14 @@ def _point_tape(code, out, a0, a1, cst, src, reg, res):
                 v = 1.0 if a <= b else 0.0
             elif op == I_NOT:
                 v = 1.0 if a == 0 else 0.0
-            else:  # I_IFZ
+            elif op == I_IFZ:
                 v = b if a != 0 else 0.0
+            elif op == I_IFELSE:
+                v = b if a != 0 else reg[a2[k]]
+            elif op == I_SOFTCLIP:
+                v = _soft_clip(a, cst[k], cst2[k])
+            else:  # I_SSAT
+                v = _ssat(a, cst[k], cst2[k])
             reg[o] = v
 
 
@@ -687,24 +732,25 @@ def _law_dual(src, sg_lo, sg_hi, src_c, n, m, V, rad, K, base, uc, lim, knee, t_
 @njit(**_J)
 def _workspace(n, m, p, R):
     V, S = n + p, n + m + p
+    nm = max(n, m)
     return (np.zeros((S, 3)), np.zeros((S, V)), np.zeros((S, V)), np.zeros(S, np.bool_),
             np.zeros(V), np.zeros((R, 3)), np.zeros((R, V)), np.zeros((R, V)),
             np.zeros(R, np.int8), np.zeros(R, np.bool_), np.zeros(V), np.zeros(V),
-            np.zeros((n, 2)), np.zeros((n, V)), np.zeros((n, V)),
+            np.zeros((nm, 2)), np.zeros((nm, V)), np.zeros((nm, V)),
             np.zeros((S, 3)), np.zeros((S, S)), np.zeros((S, S)), np.zeros(S, np.bool_),
             np.zeros(S), np.zeros((R, S)), np.zeros((R, S)), np.zeros(S), np.zeros(S),
-            np.zeros((n, 2)), np.zeros((n, S)), np.zeros((n, S)),
+            np.zeros((nm, 2)), np.zeros((nm, S)), np.zeros((nm, S)),
             np.zeros((n, n)), np.zeros((m + n, n)), np.zeros(n), np.zeros(S), np.zeros(R))
 
 
 @njit(**_J)
-def _lin_box(zlo, zhi, wlo, whi, xlo, xhi, P, tape, ws, jgc, jgr, jwc, jwr, res):
+def _lin_box(zlo, zhi, wlo, whi, xlo, xhi, P, tapes, ws, jgc, jgr, jwc, jwr, res):
     """One box of :meth:`ReturnCertifier._linearised` into ``jgc, jgr`` ``(n, n)``,
     ``jwc, jwr`` ``(n, p)`` and ``res`` ``(n,)``. Returns ``(status, valid)``; where the
     law's inputs leave ``U`` on the box, :data:`RAISES` (the numpy path then evaluates the
     hover state there, as :meth:`ReturnCertifier._linearised` does)."""
-    xe, Vm, Va, T, Ta, K, base, uec, uc, lim, knee, ulo, uhi, dt, resid = P
-    code, out, a0, a1, cst = tape
+    xe, Vm, Va, T, Ta, K, base, uec, uc, lim, knee, ulo, uhi, dt, resid, mode = P
+    sys_tp, law_tp, loop_tp = tapes
     src, sg_lo, sg_hi, src_c, rad, reg, g_lo, g_hi, kind, has_c, t_lo, t_hi = ws[:12]
     fo, fo_lo, fo_hi = ws[12:15]
     n, m = K.shape[1], K.shape[0]
@@ -734,15 +780,27 @@ def _lin_box(zlo, zhi, wlo, whi, xlo, xhi, P, tape, ws, jgc, jgr, jwc, jwr, res)
             g = 1.0 if q == n + j else 0.0
             sg_lo[s, q], sg_hi[s, q] = g, g
         src_c[s] = True
-    _law_dual(src, sg_lo, sg_hi, src_c, n, m, V, rad, K, base, uc, lim, knee, t_lo, t_hi)
-    for i in range(m):
-        # the soft clip keeps the law inside U (its limit is a share of U's half-range);
-        # an input outside it would need the hover-state substitution of the numpy path
-        if not (src[n + i, 0] >= ulo[i] and src[n + i, 1] <= uhi[i]):
-            return RAISES, False
     # ``centred`` as a value, not a literal, so that both calls share one compilation
     centred = V > 0
-    st = _dual_tape(code, out, a0, a1, cst, src, sg_lo, sg_hi, src_c, rad, V, centred,
+    if mode == MODE_AUTO:
+        # AutoLaw: its law written out, then the system's tape on (x, u, w)
+        _law_dual(src, sg_lo, sg_hi, src_c, n, m, V, rad, K, base, uc, lim, knee, t_lo, t_hi)
+        for i in range(m):
+            fo[i, 0], fo[i, 1] = src[n + i, 0], src[n + i, 1]
+        loop = sys_tp
+    else:
+        # a traced law: its tape on x for the inputs' check, then the closed loop's tape
+        st = _dual_tape(law_tp, src, sg_lo, sg_hi, src_c, rad, V, centred,
+                        reg, g_lo, g_hi, kind, has_c, t_lo, t_hi, fo, fo_lo, fo_hi)
+        if st != OK:
+            return st, False
+        loop = loop_tp
+    for i in range(m):
+        # the inputs must stay inside U on the box (the plant would clip them); where they
+        # do not, the numpy path substitutes the hover state (ReturnCertifier._linearised)
+        if not (fo[i, 0] >= ulo[i] and fo[i, 1] <= uhi[i]):
+            return RAISES, False
+    st = _dual_tape(loop, src, sg_lo, sg_hi, src_c, rad, V, centred,
                     reg, g_lo, g_hi, kind, has_c, t_lo, t_hi, fo, fo_lo, fo_hi)
     if st != OK:
         return st, False
@@ -760,7 +818,7 @@ def _lin_box(zlo, zhi, wlo, whi, xlo, xhi, P, tape, ws, jgc, jgr, jwc, jwr, res)
     for i in range(n):
         res[i] = 0.0
     if dt > 0:
-        st = _sampling(xlo, xhi, wlo, whi, P, tape, ws, res)
+        st = _sampling(xlo, xhi, wlo, whi, P, tapes, ws, res)
         if st != OK:
             return st, False
     for i in range(n):
@@ -769,11 +827,12 @@ def _lin_box(zlo, zhi, wlo, whi, xlo, xhi, P, tape, ws, jgc, jgr, jwc, jwr, res)
 
 
 @njit(**_J)
-def _sampling(xlo, xhi, wlo, whi, P, tape, ws, res):
-    """:meth:`ReturnCertifier._sampling` on one box, the law's range and slope from
-    :meth:`AutoLaw.input_bounds`."""
-    xe, Vm, Va, T, Ta, K, base, uec, uc, lim, knee, ulo, uhi, dt, resid = P
-    code, out, a0, a1, cst = tape
+def _sampling(xlo, xhi, wlo, whi, P, tapes, ws, res):
+    """:meth:`ReturnCertifier._sampling` on one box: the law's range and slope from
+    :meth:`AutoLaw.input_bounds` or from its traced tape on plain variables, then the
+    system's tape on ``(x, u, w)``."""
+    xe, Vm, Va, T, Ta, K, base, uec, uc, lim, knee, ulo, uhi, dt, resid, mode = P
+    sys_tp, law_tp, loop_tp = tapes
     kind, has_c = ws[8], ws[9]
     fo = ws[12]
     src2, s2_lo, s2_hi, s2_c, rad2, g2_lo, g2_hi, t2_lo, t2_hi, f2, f2_lo, f2_hi = ws[15:27]
@@ -782,40 +841,51 @@ def _sampling(xlo, xhi, wlo, whi, P, tape, ws, res):
     n, m = K.shape[1], K.shape[0]
     p = wlo.shape[0]
     S = n + m + p
-    for j in range(n):
-        src2[j, 0] = xlo[j]
-        src2[j, 1] = xhi[j]
-    for i in range(m):
-        # vc = (u_e - c) - (x_c - x_e) K^T, vr = x_r |K|^T, then the saturation's range
-        # and its largest slope over [vc - vr, vc + vr]
-        d = 0.0
-        vr = 0.0
-        for j in range(n):
-            d += (0.5 * (src2[j, 0] + src2[j, 1]) - xe[j]) * K[i, j]
-            vr += (0.5 * (src2[j, 1] - src2[j, 0])) * abs(K[i, j])
-        vc = uec[i] - d
-        lo, hi = vc - vr, vc + vr
-        kn = knee[i]
-        L = lim[i]
-        near = _mx(_mn(abs(lo), abs(hi)), 0.0)
-        if lo <= 0.0 and hi >= 0.0:
-            near = 0.0
-        th = math.tanh(_mx(near - kn, 0.0) / (L - kn))
-        slope = 1.0 if near <= kn else 1.0 - th * th
-        src2[n + i, 0] = _soft_clip(lo, L, kn) + uc[i]
-        src2[n + i, 1] = _soft_clip(hi, L, kn) + uc[i]
-        for j in range(n):
-            lu[i, j] = (1.0 + 1e-12) * slope * abs(K[i, j])
-    for j in range(p):
-        src2[n + m + j, 0], src2[n + m + j, 1] = wlo[j], whi[j]
+    plain = S < 0  # False, as a value (see _lin_box)
     for s in range(S):
         src2[s, 2] = 0.0
         s2_c[s] = False
         for q in range(S):
             g = 1.0 if q == s else 0.0
             s2_lo[s, q], s2_hi[s, q] = g, g
-    plain = S < 0  # False, as a value (see _lin_box)
-    st = _dual_tape(code, out, a0, a1, cst, src2, s2_lo, s2_hi, s2_c, rad2, S, plain,
+    for j in range(n):
+        src2[j, 0] = xlo[j]
+        src2[j, 1] = xhi[j]
+    if mode == MODE_AUTO:
+        for i in range(m):
+            # vc = (u_e - c) - (x_c - x_e) K^T, vr = x_r |K|^T, then the saturation's
+            # range and its largest slope over [vc - vr, vc + vr]
+            d = 0.0
+            vr = 0.0
+            for j in range(n):
+                d += (0.5 * (src2[j, 0] + src2[j, 1]) - xe[j]) * K[i, j]
+                vr += (0.5 * (src2[j, 1] - src2[j, 0])) * abs(K[i, j])
+            vc = uec[i] - d
+            lo, hi = vc - vr, vc + vr
+            kn = knee[i]
+            L = lim[i]
+            near = _mx(_mn(abs(lo), abs(hi)), 0.0)
+            if lo <= 0.0 and hi >= 0.0:
+                near = 0.0
+            th = math.tanh(_mx(near - kn, 0.0) / (L - kn))
+            slope = 1.0 if near <= kn else 1.0 - th * th
+            src2[n + i, 0] = _soft_clip(lo, L, kn) + uc[i]
+            src2[n + i, 1] = _soft_clip(hi, L, kn) + uc[i]
+            for j in range(n):
+                lu[i, j] = (1.0 + 1e-12) * slope * abs(K[i, j])
+    else:
+        # the law on plain variables over the box: its range and |du/dx|
+        st = _dual_tape(law_tp, src2, s2_lo, s2_hi, s2_c, rad2, S, plain,
+                        reg, g2_lo, g2_hi, kind, has_c, t2_lo, t2_hi, f2, f2_lo, f2_hi)
+        if st != OK:
+            return st
+        for i in range(m):
+            src2[n + i, 0], src2[n + i, 1] = f2[i, 0], f2[i, 1]
+            for j in range(n):
+                lu[i, j] = _mx(abs(f2_lo[i, j]), abs(f2_hi[i, j]))
+    for j in range(p):
+        src2[n + m + j, 0], src2[n + m + j, 1] = wlo[j], whi[j]
+    st = _dual_tape(sys_tp, src2, s2_lo, s2_hi, s2_c, rad2, S, plain,
                     reg, g2_lo, g2_hi, kind, has_c, t2_lo, t2_hi, f2, f2_lo, f2_hi)
     if st != OK:
         return st
@@ -881,34 +951,37 @@ def _solve(a, b, n):
 
 
 @njit(**_J)
-def _point_loop(x, w, P, tape, src, reg, g):
-    """The closed loop at a point (:meth:`AutoLaw.law` with numpy, then the tape) into
-    ``g`` ``(n,)``."""
-    xe, Vm, Va, T, Ta, K, base, uec, uc, lim, knee, ulo, uhi, dt, resid = P
-    code, out, a0, a1, cst = tape
+def _point_loop(x, w, P, tapes, src, reg, g):
+    """The closed loop at a point into ``g`` ``(n,)``: :meth:`AutoLaw.law` with numpy,
+    then the system's tape, or the traced closed loop's tape."""
+    xe, Vm, Va, T, Ta, K, base, uec, uc, lim, knee, ulo, uhi, dt, resid, mode = P
+    sys_tp, law_tp, loop_tp = tapes
     n, m = K.shape[1], K.shape[0]
     p = w.shape[0]
     for j in range(n):
         src[j] = x[j]
+    for j in range(p):
+        src[n + m + j] = w[j]
+    if mode != MODE_AUTO:
+        _point_tape(loop_tp, src, reg, g)
+        return
     for i in range(m):
         v = uec[i]
         for j in range(n):
             if K[i, j] != 0.0:
                 v = (x[j] - xe[j]) * (-K[i, j]) + v
         src[n + i] = _soft_clip(v, lim[i], knee[i]) + uc[i]
-    for j in range(p):
-        src[n + m + j] = w[j]
-    _point_tape(code, out, a0, a1, cst, src, reg, g)
+    _point_tape(sys_tp, src, reg, g)
 
 
 @njit(**_J)
-def linearised(zlo, zhi, wlo, whi, xlo, xhi, P, tape, R, valid, jgc, jgr, jwc, jwr, res):
+def linearised(zlo, zhi, wlo, whi, xlo, xhi, P, tapes, R, valid, jgc, jgr, jwc, jwr, res):
     """:meth:`ReturnCertifier._linearised` over ``N`` boxes (outputs written in place).
     Returns :data:`OK` or :data:`RAISES`."""
     n, m, p = zlo.shape[1], P[5].shape[0], wlo.shape[1]
     ws = _workspace(n, m, p, R)
     for b in range(zlo.shape[0]):
-        st, ok = _lin_box(zlo[b], zhi[b], wlo[b], whi[b], xlo[b], xhi[b], P, tape, ws,
+        st, ok = _lin_box(zlo[b], zhi[b], wlo[b], whi[b], xlo[b], xhi[b], P, tapes, ws,
                           jgc[b], jgr[b], jwc[b], jwr[b], res[b])
         if st != OK:
             return st
@@ -925,7 +998,7 @@ def _query(tab1, tab2, qlo, qhi, wlo, whi, ia, ib, ik):
 
 
 @njit(**_J)
-def slopes(zlo, zhi, a, b, tau, query, tab1, tab2, gpi, P, tape, R, pad, e_lo, e_hi, xlo, xhi,
+def slopes(zlo, zhi, a, b, tau, query, tab1, tab2, gpi, P, tapes, R, pad, e_lo, e_hi, xlo, xhi,
            wlo, whi, g_l, g_u, valid):
     """:meth:`ReturnCertifier._slopes` over ``N`` boxes: the enclosures ``[e_lo, e_hi]``
     the slopes ``a, b`` imply over ``tau`` (``(N,)``), their ``x`` hulls, the bound of
@@ -966,7 +1039,7 @@ def slopes(zlo, zhi, a, b, tau, query, tab1, tab2, gpi, P, tape, R, pad, e_lo, e
                 if not qlo[i] <= qhi[i]:
                     return RAISES
             _query(tab1, tab2, qlo, qhi, wlo[bx], whi[bx], ia, ib, ik)
-        st, ok = _lin_box(e_lo[bx], e_hi[bx], wlo[bx], whi[bx], xlo[bx], xhi[bx], P, tape, ws,
+        st, ok = _lin_box(e_lo[bx], e_hi[bx], wlo[bx], whi[bx], xlo[bx], xhi[bx], P, tapes, ws,
                           jgc, jgr, jwc, jwr, res)
         if st != OK:
             return st
@@ -991,7 +1064,7 @@ def slopes(zlo, zhi, a, b, tau, query, tab1, tab2, gpi, P, tape, R, pad, e_lo, e
                 for j in range(n):
                     acc += face[j] * Vm[k, j]
                 xf[k] = xe[k] + acc
-            _point_loop(xf, wc, P, tape, psrc, preg, g)
+            _point_loop(xf, wc, P, tapes, psrc, preg, g)
             gz = 0.0
             for k in range(n):
                 gz += g[k] * T[i, k]
@@ -1016,26 +1089,24 @@ def slopes(zlo, zhi, a, b, tau, query, tab1, tab2, gpi, P, tape, R, pad, e_lo, e
 
 
 @njit(**_J)
-def eval_dual(tape, R, src, sg_lo, sg_hi, src_c, rad, centred, n):
+def eval_dual(tp, R, src, sg_lo, sg_hi, src_c, rad, centred, n):
     """The tape on Dual sources (see :func:`_dual_tape`), for the tests: ``(status, res,
     res_glo, res_ghi)``."""
-    code, out, a0, a1, cst = tape
     V = sg_lo.shape[1]
     reg, g_lo, g_hi = np.zeros((R, 3)), np.zeros((R, V)), np.zeros((R, V))
     kind, has_c = np.zeros(R, np.int8), np.zeros(R, np.bool_)
     t_lo, t_hi = np.zeros(V), np.zeros(V)
     res, r_lo, r_hi = np.zeros((n, 2)), np.zeros((n, V)), np.zeros((n, V))
-    st = _dual_tape(code, out, a0, a1, cst, src, sg_lo, sg_hi, src_c, rad, V, centred, reg,
+    st = _dual_tape(tp, src, sg_lo, sg_hi, src_c, rad, V, centred, reg,
                     g_lo, g_hi, kind, has_c, t_lo, t_hi, res, r_lo, r_hi)
     return st, res, r_lo, r_hi
 
 
 @njit(**_J)
-def eval_point(tape, R, src, n):
+def eval_point(tp, R, src, n):
     """The tape on numbers (see :func:`_point_tape`), for the tests."""
-    code, out, a0, a1, cst = tape
     res = np.zeros(n)
-    _point_tape(code, out, a0, a1, cst, src, np.zeros(R), res)
+    _point_tape(tp, src, np.zeros(R), res)
     return res
 
 
@@ -1045,29 +1116,204 @@ _NO_TABLE = ((np.zeros(2), np.zeros(2), np.ones(2), np.ones(2, np.int64), np.zer
 
 
 # ---------------------------------------------------------------------------------------
+# Tapes: a declared system's, and a law's traced
+# ---------------------------------------------------------------------------------------
+def _tape(rows) -> tuple:
+    """Rows ``(code, out, a0, a1, a2, c1, c2)`` as the interpreter's arrays."""
+    cols = list(zip(*rows)) if rows else [()] * 7
+    ints = tuple(np.ascontiguousarray(np.array(c, np.int64).reshape(-1)) for c in cols[:5])
+    return ints + tuple(np.ascontiguousarray(np.array(c, float).reshape(-1)) for c in cols[5:])
+
+
+def _encode(system):
+    """The declared system's tape ``(tape, registers)``, or None when it uses an operation
+    outside :data:`SUPPORTED`."""
+    offset = (0, system.n, system.n + system.m)
+    rows = []
+    for ins in system._tape:
+        if ins.op not in _CODES:
+            return None
+        code = _CODES[ins.op]
+        if code == I_INPUT:
+            rows.append((code, ins.out, offset[ins.args[0]] + ins.args[1], -1, -1, 0.0, 0.0))
+        elif code == I_CONST:
+            rows.append((code, ins.out, -1, -1, -1, float(ins.const), 0.0))
+        elif code == I_OUTPUT:
+            rows.append((code, ins.out, ins.args[0], ins.args[1], -1, 0.0, 0.0))
+        else:
+            args = tuple(ins.args) + (-1, -1)
+            rows.append((code, ins.out, args[0], args[1], args[2], 0.0, 0.0))
+    return _tape(rows), int(system._eval.n_work)
+
+
+class _Untraceable(Exception):
+    """The law does something a tape cannot record (a branch on a value, an array)."""
+
+
+class _T:
+    """A value of a law being traced: a register of the tape."""
+
+    __slots__ = ("tr", "r")
+    __array_ufunc__ = None  # numpy defers to the reflected operations, which refuse arrays
+
+    def __init__(self, tr, r):
+        self.tr, self.r = tr, r
+
+    def _bin(self, code, a, b):
+        return self.tr.new(code, self.tr.reg(a), self.tr.reg(b))
+
+    def __add__(self, o):
+        return self._bin(I_ADD, self, o)
+
+    def __radd__(self, o):
+        return self._bin(I_ADD, o, self)
+
+    def __sub__(self, o):
+        return self._bin(I_SUB, self, o)
+
+    def __rsub__(self, o):
+        return self._bin(I_SUB, o, self)
+
+    def __mul__(self, o):
+        return self._bin(I_MUL, self, o)
+
+    def __rmul__(self, o):
+        return self._bin(I_MUL, o, self)
+
+    def __truediv__(self, o):
+        return self._bin(I_DIV, self, o)
+
+    def __rtruediv__(self, o):
+        return self._bin(I_DIV, o, self)
+
+    def __neg__(self):
+        return self.tr.new(I_NEG, self.r)
+
+    def __bool__(self):
+        raise _Untraceable("a branch on a traced value")
+
+
+class _Tracer:
+    """Records the operations of a law (or closed loop) written against ``ops`` into a
+    tape: the operations :class:`~safemm.interval.Dual` and ``DUAL_OPS`` would perform,
+    in their order, with Python's numbers folded as Python folds them."""
+
+    def __init__(self):
+        self.rows: list = []
+
+    def new(self, code, a0=-1, a1=-1, a2=-1, c1=0.0, c2=0.0) -> _T:
+        r = len(self.rows)
+        self.rows.append((code, r, a0, a1, a2, float(c1), float(c2)))
+        return _T(self, r)
+
+    def reg(self, v) -> int:
+        if isinstance(v, _T):
+            if v.tr is not self:
+                raise _Untraceable("a value of another trace")
+            return v.r
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.floating,
+                                                                 np.integer)):
+            raise _Untraceable(f"a {type(v).__name__} in the law's arithmetic")
+        return self.new(I_CONST, c1=float(v)).r
+
+    def traced(self, v) -> int:
+        """A register of a Dual operand (a function of numbers only fails in
+        ``DUAL_OPS``, so it is not traced)."""
+        if not isinstance(v, _T):
+            raise _Untraceable("an elementary function of numbers only")
+        return self.reg(v)
+
+
+class _TraceOps:
+    """``ops`` for tracing: the functions of :data:`safemm.interval.OPS`."""
+
+    def __init__(self, tr: _Tracer):
+        self.tr = tr
+        for name, code in (("sin", I_SIN), ("cos", I_COS), ("tan", I_TAN), ("tanh", I_TANH),
+                           ("sq", I_SQ), ("sqrt", I_SQRT), ("exp", I_EXP), ("log", I_LOG),
+                           ("atan", I_ATAN), ("fabs", I_FABS), ("sign", I_SIGN)):
+            setattr(self, name, lambda a, code=code: tr.new(code, tr.traced(a)))
+        for name, code in (("fmin", I_FMIN), ("fmax", I_FMAX), ("lt", I_LT), ("le", I_LE)):
+            setattr(self, name, lambda a, b, code=code: self._two(code, a, b))
+
+    def _two(self, code, a, b):
+        if not (isinstance(a, _T) or isinstance(b, _T)):
+            raise _Untraceable("a function of numbers only")
+        return self.tr.new(code, self.tr.reg(a), self.tr.reg(b))
+
+    def soft_clip(self, a, lim, knee):
+        return self.tr.new(I_SOFTCLIP, self.tr.traced(a), c1=float(lim), c2=float(knee))
+
+    def ssat(self, a, lo_lim, hi_lim):
+        return self.tr.new(I_SSAT, self.tr.traced(a), c1=float(lo_lim), c2=float(hi_lim))
+
+    def logic_not(self, c):
+        return 1.0 - c
+
+    def if_else(self, c, a, b):
+        if not any(isinstance(v, _T) for v in (c, a, b)):
+            raise _Untraceable("a selection of numbers only")
+        tr = self.tr
+        return tr.new(I_IFELSE, tr.reg(c), tr.reg(a), tr.reg(b))
+
+    def if_else_zero(self, c, a):
+        if not (isinstance(c, _T) or isinstance(a, _T)):
+            raise _Untraceable("a selection of numbers only")
+        return self.tr.new(I_IFZ, self.tr.reg(c), self.tr.reg(a))
+
+
+def trace(fn, n: int, m: int, p: int, with_w: bool):
+    """The tape ``(tape, registers)`` of ``fn(x, ops)`` (or ``fn(x, w, ops)`` when
+    ``with_w``), its ``x`` the sources ``0 .. n-1`` and its ``w`` the sources
+    ``n + m ..``, or None when it cannot be traced."""
+    tr = _Tracer()
+    xs = [tr.new(I_INPUT, j) for j in range(n)]
+    ws = [tr.new(I_INPUT, n + m + j) for j in range(p)]
+    try:
+        out = list(fn(xs, ws, _TraceOps(tr)) if with_w else fn(xs, _TraceOps(tr)))
+        regs = [tr.reg(v) for v in out]
+    except Exception:  # anything the tracer cannot follow: the numpy path serves the law
+        return None
+    rows = tr.rows + [(I_OUTPUT, -1, r, i, -1, 0.0, 0.0) for i, r in enumerate(regs)]
+    return _tape(rows), len(tr.rows)
+
+
+_NO_TABLE = ((np.zeros(2), np.zeros(2), np.ones(2), np.ones(2, np.int64), np.zeros(1),
+              np.zeros(1)), (np.zeros((1, 1, 1, 1, 1)), np.zeros((1, 1, 1, 1, 1))))
+"""Table arguments of a kernel call whose bound is not tabulated (never read)."""
+
+_NO_TAPE = _tape([])
+"""The tape of a part the mode does not use."""
+
+
+# ---------------------------------------------------------------------------------------
 # The face of it
 # ---------------------------------------------------------------------------------------
 class CompiledLoop:
-    """A generated law's closed loop, compiled for one :class:`ReturnCertifier` (its
-    coordinates ``T``, ``V``). Made by :func:`compiled_loop`."""
+    """A law's closed loop, compiled for one :class:`ReturnCertifier` (its coordinates
+    ``T``, ``V``). Made by :func:`compiled_loop`."""
 
-    def __init__(self, certifier, tape) -> None:
+    def __init__(self, certifier, mode, tapes, R) -> None:
         law = certifier.safety
-        c = np.asarray(law.u_center, float)
-        lim = np.asarray(law.u_limit, float)
-        from safemm.autolaw import KNEE
+        n, m = certifier.system.n, certifier.system.m
+        f = np.ascontiguousarray
+        if mode == MODE_AUTO:
+            from safemm.autolaw import KNEE
 
-        K = np.ascontiguousarray(law.K, float)
-        x_e = np.asarray(law.x_e, float)
-        n = certifier.system.n
+            c = np.asarray(law.u_center, float)
+            lim = np.asarray(law.u_limit, float)
+            K = f(law.K, float)
+            auto = (K, f(law.u_e - c + K @ np.asarray(law.x_e, float)), f(law.u_e - c), f(c),
+                    f(lim), f(KNEE * lim))
+        else:
+            auto = (np.zeros((m, n)),) + tuple(np.zeros(m) for _ in range(5))
         resid = (np.zeros(n) if certifier.residual is None
                  else np.asarray(certifier.residual, float))
-        f = np.ascontiguousarray
         self.P = (f(certifier.x_e, float), f(certifier.V), f(certifier.Va), f(certifier.T),
-                  f(certifier.Ta), K, f(law.u_e - c + K @ x_e), f(law.u_e - c), f(c), f(lim),
-                  f(KNEE * lim), f(certifier.u_lo, float), f(certifier.u_hi, float),
-                  float(getattr(law, "sample_dt", 0.0)), f(resid))
-        self.tape, self.R = tape
+                  f(certifier.Ta), *auto, f(certifier.u_lo, float), f(certifier.u_hi, float),
+                  float(getattr(law, "sample_dt", 0.0)), f(resid), int(mode))
+        self.mode = mode
+        self.tapes, self.R = tapes, int(R) + 1
         self.p = certifier.system.p
         self.gpi = np.asarray(certifier.system.gp_inputs, np.int64)
         self._table = None
@@ -1081,10 +1327,9 @@ class CompiledLoop:
         jgc, jgr = np.zeros((N, n, n)), np.zeros((N, n, n))
         jwc, jwr = np.zeros((N, n, p)), np.zeros((N, n, p))
         res = np.zeros((N, n))
-        st = linearised(zlo, zhi, wlo, whi, xlo, xhi, self.P, self.tape, self.R, valid, jgc,
+        st = linearised(zlo, zhi, wlo, whi, xlo, xhi, self.P, self.tapes, self.R, valid, jgc,
                         jgr, jwc, jwr, res)
         return None if st != OK else (valid, jgc, jgr, jwc, jwr, res)
-
     def slopes(self, bound, zlo, zhi, a, b, tau, pad):
         """What :meth:`ReturnCertifier._slopes` returns, ``(g_l, g_u, e_lo, e_hi, x_lo,
         x_hi, valid)``, or None where the numpy path raises."""
@@ -1114,7 +1359,7 @@ class CompiledLoop:
             wlo, whi = (np.array(v, float) for v in bound.box_bounds(  # writeable copies
                 (xc - xr)[:, gi], (xc + xr)[:, gi]))
             tab1, tab2 = _NO_TABLE
-        st = slopes(zlo, zhi, a, b, tau, query, tab1, tab2, self.gpi, self.P, self.tape, self.R,
+        st = slopes(zlo, zhi, a, b, tau, query, tab1, tab2, self.gpi, self.P, self.tapes, self.R,
                     float(pad), e_lo, e_hi, xlo, xhi, wlo, whi, g_l, g_u, valid)
         return None if st != OK else (g_l, g_u, e_lo, e_hi, xlo, xhi, valid)
 
@@ -1128,40 +1373,41 @@ class CompiledLoop:
         return self._table[1], self._table[2]
 
 
-def _encode(system):
-    """The declared system's tape as the interpreter's arrays, or None when it uses an
-    operation outside :data:`SUPPORTED`."""
-    offset = (0, system.n, system.n + system.m)
-    rows = []
-    for ins in system._tape:
-        if ins.op not in _CODES:
-            return None
-        code = _CODES[ins.op]
-        if code == I_INPUT:
-            rows.append((code, ins.out, offset[ins.args[0]] + ins.args[1], -1, 0.0))
-        elif code == I_CONST:
-            rows.append((code, ins.out, -1, -1, float(ins.const)))
-        elif code == I_OUTPUT:
-            rows.append((code, ins.out, ins.args[0], ins.args[1], 0.0))
-        else:
-            args = tuple(ins.args) + (-1,)
-            rows.append((code, ins.out, args[0], args[1], 0.0))
-    cols = list(zip(*rows))
-    tape = tuple(np.ascontiguousarray(np.array(c, np.int64)) for c in cols[:4]) + (
-        np.ascontiguousarray(np.array(cols[4], float)),)
-    return tape, int(system._eval.n_work) + 1
-
-
 def compiled_loop(certifier) -> CompiledLoop | None:
-    """The compiled closed loop of a certifier whose law is an
-    :class:`~safemm.autolaw.AutoLaw` of its declared system (no ``domain``, every
-    operation of ``f`` in :data:`SUPPORTED`), else None (the numpy path serves it)."""
+    """The compiled closed loop of a certifier's feedback law on a declared system, else
+    None (the numpy path serves it):
+
+    - an :class:`~safemm.autolaw.AutoLaw` of its own system: its law written out;
+    - any other law without a ``domain`` or ``input_bounds`` whose ``law`` and
+      ``closed_loop`` (``open_loop`` under the law when it has one) trace to tapes
+      (:func:`trace`: arithmetic and the ``ops`` functions, no branch on a value).
+
+    Every operation of the system's ``f`` must be in :data:`SUPPORTED`."""
     from safemm.autolaw import AutoLaw
 
     law, system = certifier.safety, certifier.system
-    if not isinstance(law, AutoLaw) or law.system is not system:
-        return None
-    if getattr(law, "domain", None) is not None or not hasattr(system, "_tape"):
+    if not hasattr(system, "_tape") or getattr(law, "domain", None) is not None:
         return None
     enc = _encode(system)
-    return None if enc is None else CompiledLoop(certifier, enc)
+    if enc is None:
+        return None
+    sys_tp, r_sys = enc
+    n, m, p = system.n, system.m, system.p
+    if isinstance(law, AutoLaw):
+        if law.system is not system:
+            return None
+        return CompiledLoop(certifier, MODE_AUTO, (sys_tp, _NO_TAPE, _NO_TAPE), r_sys)
+    if hasattr(law, "input_bounds"):
+        return None
+    law_t = trace(law.law, n, m, p, False)
+    open_loop = getattr(law, "open_loop", None)
+    if open_loop is not None:
+        def loop(x, w, ops):
+            return open_loop(x, list(law.law(x, ops)), w, ops)
+    else:
+        loop = law.closed_loop
+    loop_t = trace(loop, n, m, p, True)
+    if law_t is None or loop_t is None:
+        return None
+    return CompiledLoop(certifier, MODE_TRACED, (sys_tp, law_t[0], loop_t[0]),
+                        max(r_sys, law_t[1], loop_t[1]))

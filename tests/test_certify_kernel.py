@@ -59,6 +59,7 @@ def test_the_interpreter_gives_interval_arithmetics_bounds_operation_by_operatio
     rounding, over boxes from thin to wide (where steps and selections are undecided)."""
     system = _zoo()
     tape, R = ck._encode(system)
+    R += 1  # the scratch register of a division (CompiledLoop adds it)
     rng = np.random.default_rng(3)
     n, m, p = system.n, system.m, system.p
     for width in (1e-6, 0.05, 0.5, 2.0):
@@ -102,6 +103,7 @@ def test_where_interval_arithmetic_raises_the_interpreter_says_so():
                      unknowns={"w": ("m/s^2", ("a",))}, input_box=([-1.0], [1.0]),
                      f=lambda x, u, w: [x[1], u[0] / x[0] + w[0]])
     tape, R = ck._encode(system)
+    R += 1  # the scratch register of a division (CompiledLoop adds it)
     duals = variables(np.array([[-0.1, 0.0, 0.0, 0.0]]), np.array([[0.1, 0.1, 0.1, 0.1]]))
     with pytest.raises(ValueError, match="division by an interval holding 0"):
         system.field(duals[:2], duals[2:3], duals[3:], DUAL_OPS)
@@ -168,19 +170,113 @@ def test_compiled_proofs_certify_what_the_numpy_proofs_certify(name, monkeypatch
                 np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12)
 
 
-def test_only_generated_laws_of_their_own_declared_system_are_compiled():
-    """A hand-written law, or a generated law certified for another system object, is
-    served by the numpy path."""
-    cert, band, lo, hi = _many_boxes("drag_di", 1, 0)
-    assert cert._compiled is not None and PAD > 0
+def _traced_dual(fn, lo, hi, n):
+    """``fn(x, ops)`` traced and run by the interpreter on the plain Dual variables of the
+    boxes ``[lo, hi]``, against ``fn`` on :class:`~safemm.interval.Dual`."""
+    tape, R = ck.trace(fn, n, 0, 0, False)
+    duals = variables(lo, hi)
+    want = list(fn(duals, DUAL_OPS))
+    src, glo, ghi, has_c = _sources(duals)
+    for b in range(len(lo)):
+        st, res, r_lo, r_hi = ck.eval_dual(tape, R + 1, src[b], glo[b], ghi[b], has_c,
+                                           np.zeros(n), False, len(want))
+        assert st == ck.OK
+        _close(res[:, 0], [d.lo[b] for d in want])
+        _close(res[:, 1], [d.hi[b] for d in want])
+        _close(r_lo, np.stack([d.glo[b] for d in want]))
+        _close(r_hi, np.stack([d.ghi[b] for d in want]))
+        pts = np.random.default_rng(b).uniform(lo[b], hi[b])
+        with np.errstate(all="ignore"):
+            _close(ck.eval_point(tape, R + 1, pts, len(want)),
+                   [float(v) for v in fn(list(pts), NUMPY_OPS)])
 
-    class Hand:
-        """A law with the protocol but not generated."""
+
+def test_a_traced_law_gives_its_own_dual_arithmetic():
+    """A hand-written law is traced (its operations on ``ops`` and numbers, in Python's
+    order): the tape run by the interpreter gives what the law gives on Duals and on
+    points, including the functions only laws use (``soft_clip``, ``ssat``, a three-way
+    ``if_else``) and numbers on either side of every operator."""
+
+    def law(x, ops):
+        a, b, c = x
+        s = ops.soft_clip(a * 2.0 - b, 1.5, 1.2)
+        t = ops.ssat(0.5 - c / (3.0 + b * b), -0.7, 0.9)
+        u = ops.if_else(ops.lt(a, b), s * t, 1.0 - ops.fmin(c, 0.2))
+        v = ops.if_else_zero(ops.logic_not(ops.le(c, 0.0)), 2.0 / (2.5 + a)) + ops.fmax(0.1, a)
+        return u - 0.3, -v * 1.5 + ops.tanh(s) * ops.sq(t)
+
+    rng = np.random.default_rng(11)
+    for width in (1e-6, 0.1, 1.0):
+        lo = rng.uniform(-1.0, 1.0, (30, 3))
+        _traced_dual(law, lo, lo + width * rng.uniform(0.0, 1.0, lo.shape), 3)
+
+
+def test_what_a_tape_cannot_record_is_not_traced():
+    """A law that branches on a value, calls numpy on its states or raises is served by
+    the numpy path (no tape)."""
+
+    def branch(x, ops):
+        return (x[0] if x[0] > 0 else -x[0],)
+
+    def numpy_call(x, ops):
+        return (np.tanh(x[0]),)
+
+    def pure_number(x, ops):
+        return (ops.sin(0.3) * x[0],)
+
+    for fn in (branch, numpy_call, pure_number):
+        assert ck.trace(fn, 2, 0, 0, False) is None
+
+
+def test_the_boats_hand_written_law_runs_compiled_with_the_numpy_paths_bounds():
+    """The boat's station keeping (:mod:`safemm.examples.boat`, written against ``ops``)
+    is traced: its slopes, linearisation and whole proofs equal the numpy path's."""
+    from safemm.examples.boat import StationKeeping, boat
+    from safemm.scenario import load_scenario
+
+    scn = load_scenario("boat_ode")
+    law = StationKeeping(tuple(scn.safety.target), scn.input_box, boat.params.drag, 0.4)
+    cert = ReturnCertifier(boat, law, scn.unsafe, scn.safe, tau=scn.safety.tau,
+                           t_max=scn.safety.t_max)
+    system = boat
+    assert cert._compiled is not None and cert._compiled.mode == ck.MODE_TRACED
+    band = IntervalBound(np.array([0.3]), np.array([0.5]))
+    rng = np.random.default_rng(2)
+    N, n = 40, system.n
+    zc = rng.normal(size=(N, n))
+    zr = np.abs(rng.normal(size=(N, n))) * np.exp(rng.normal(size=(N, 1)))
+    a = rng.normal(size=(N, n))
+    b = a + np.abs(rng.normal(size=(N, n)))
+    got, want = _both(cert, lambda: cert._slopes(band, zc - zr, zc + zr, a, b, np.full((N, 1), 0.3)))
+    for x, y in zip(got, want):
+        _close(x, y)
+    centre = np.array([[2.0, 1.5, 0.3, 0.3], [1.0, 2.5, 0.3, 0.3], [3.0, 2.0, 0.3, 0.3]])
+    lo, hi = centre - [0.1, 0.1, 0.05, 0.05], centre + [0.1, 0.1, 0.05, 0.05]
+    got, want = _both(cert, lambda: cert.certify(band, lo, hi))
+    assert any(c.certified for c in want)
+    for g, w in zip(got, want):
+        assert (g.certified, g.reason) == (w.certified, w.reason)
+        if w.certified:
+            np.testing.assert_allclose(g.lo, w.lo, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(g.hi, w.hi, rtol=1e-9, atol=1e-12)
+
+
+def test_only_laws_of_their_own_declared_system_without_a_domain_are_compiled():
+    """A generated law certified for another system object, or a law with a ``domain``
+    (checked by the numpy path), is served by the numpy path."""
+    cert, band, lo, hi = _many_boxes("drag_di", 1, 0)
+    assert cert._compiled is not None and cert._compiled.mode == ck.MODE_AUTO and PAD > 0
+    other = SYSTEMS["drag_di"][0]()
+    foreign = ReturnCertifier(other, cert.safety, (), Box([-1.0, -2.0], [1.5, 2.0]), tau=0.1)
+    assert foreign._compiled is None
+
+    class Domained:
+        """The generated law with a domain."""
 
         def __init__(self, law):
-            self.__dict__.update({k: getattr(law, k) for k in (
-                "equilibrium", "w_nominal", "sample_dt", "state_scale", "hold")})
             self._law = law
+            for k in ("equilibrium", "w_nominal", "sample_dt", "state_scale", "hold"):
+                setattr(self, k, getattr(law, k))
 
         def law(self, x, ops):
             return self._law.law(x, ops)
@@ -188,11 +284,10 @@ def test_only_generated_laws_of_their_own_declared_system_are_compiled():
         def closed_loop(self, x, w, ops):
             return self._law.closed_loop(x, w, ops)
 
-    hand = ReturnCertifier(cert.system, Hand(cert.safety), (), Box([-1.0, -2.0], [1.5, 2.0]),
-                           tau=0.1)
-    assert hand._compiled is None
-    assert ck.compiled_loop(hand) is None
-    other = SYSTEMS["drag_di"][0]()
-    foreign = ReturnCertifier(other, cert.safety, (), Box([-1.0, -2.0], [1.5, 2.0]), tau=0.1)
-    assert foreign._compiled is None
+        def domain(self, xlo, xhi):
+            return np.ones(len(xlo), bool)
+
+    domained = ReturnCertifier(cert.system, Domained(cert.safety), (),
+                               Box([-1.0, -2.0], [1.5, 2.0]), tau=0.1)
+    assert domained._compiled is None
     assert isinstance(band, IntervalBound)
