@@ -25,6 +25,10 @@ A feedback law of any system is certifiable when it has (as :class:`QuadReturn` 
 - optionally ``coordinates()`` (``T`` of the error coordinates ``z = T (x - x_e)``),
   ``state_scale`` (typical size of each state), ``domain(lo, hi)`` (boxes on which
   ``closed_loop`` is the closed loop) and ``periodic`` (``(index, period)`` pairs).
+
+On a declared system, a law without ``domain`` or ``input_bounds`` whose two functions use
+only arithmetic and ``ops`` (no branch on a value, no numpy call on a state) is traced
+once and its proofs run compiled, with the same bounds (:mod:`safemm._certify_kernel`).
 """
 
 from __future__ import annotations
