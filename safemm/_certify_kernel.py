@@ -1289,6 +1289,12 @@ _NO_TAPE = _tape([])
 # ---------------------------------------------------------------------------------------
 # The face of it
 # ---------------------------------------------------------------------------------------
+def _own(a, dtype=float) -> np.ndarray:
+    """``a`` as a writeable C-contiguous array (a copy when it is not): numba compiles
+    a readonly or strided argument apart, about 45 s a signature."""
+    return np.require(a, dtype, ["C", "W"])
+
+
 class CompiledLoop:
     """A law's closed loop, compiled for one :class:`ReturnCertifier` (its coordinates
     ``T``, ``V``). Made by :func:`compiled_loop`."""
@@ -1296,7 +1302,7 @@ class CompiledLoop:
     def __init__(self, certifier, mode, tapes, R) -> None:
         law = certifier.safety
         n, m = certifier.system.n, certifier.system.m
-        f = np.ascontiguousarray
+        f = _own
         if mode == MODE_AUTO:
             from safemm.autolaw import KNEE
 
@@ -1327,6 +1333,7 @@ class CompiledLoop:
         jgc, jgr = np.zeros((N, n, n)), np.zeros((N, n, n))
         jwc, jwr = np.zeros((N, n, p)), np.zeros((N, n, p))
         res = np.zeros((N, n))
+        zlo, zhi, wlo, whi, xlo, xhi = (_own(v) for v in (zlo, zhi, wlo, whi, xlo, xhi))
         st = linearised(zlo, zhi, wlo, whi, xlo, xhi, self.P, self.tapes, self.R, valid, jgc,
                         jgr, jwc, jwr, res)
         return None if st != OK else (valid, jgc, jgr, jwc, jwr, res)
@@ -1336,9 +1343,9 @@ class CompiledLoop:
         from safemm.tables import TabulatedBound
 
         N, n = zlo.shape
-        tau = np.ascontiguousarray(np.broadcast_to(np.asarray(tau, float).reshape(-1), (N,)))
-        f = np.ascontiguousarray
-        zlo, zhi, a, b = f(zlo, float), f(zhi, float), f(a, float), f(b, float)
+        tau = _own(np.broadcast_to(np.asarray(tau, float).reshape(-1), (N,)))
+        f = _own
+        zlo, zhi, a, b = f(zlo), f(zhi), f(a), f(b)
         p = self.p
         e_lo, e_hi, xlo, xhi = (np.empty((N, n)) for _ in range(4))
         g_l, g_u = np.empty((N, n)), np.empty((N, n))
@@ -1369,7 +1376,10 @@ class CompiledLoop:
         if self._table is None or self._table[0] is not bound:
             from safemm._kernels import table_args
 
-            self._table = (bound, *table_args(bound))
+            tab1, tab2 = table_args(bound)
+            # owned and contiguous, as the dummy tables are: one compilation serves both
+            self._table = (bound, tuple(_own(t, t.dtype) for t in tab1),
+                           tuple(_own(t) for t in tab2))
         return self._table[1], self._table[2]
 
 

@@ -421,7 +421,7 @@ class ReturnCertifier:
         gi = list(self.system.gp_inputs)
         wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(xlo[:, gi], xhi[:, gi]))
         got = None if self._compiled is None else self._compiled.linearised(
-            *(np.ascontiguousarray(v, float) for v in (zlo, zhi, wlo, whi, xlo, xhi)))
+            zlo, zhi, wlo, whi, xlo, xhi)
         if got is not None:
             return (xlo, xhi, wlo, whi, *got)
         jac = self._jac_z_open(zlo, zhi, wlo, whi)
