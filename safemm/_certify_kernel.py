@@ -1,29 +1,37 @@
-"""Compiled face slopes of a generated law's closed loop (issue 21: planning in real time).
+"""Compiled face slopes of a safety law's closed loop (issue 21: planning in real time).
 
 :class:`~safemm.certify.ReturnCertifier` proves a return by stepping a face-wise tube whose
 every sub-step bounds the closed loop ``G = T F(x_e + V z, w)`` over boxes: interval
 Jacobians from :class:`~safemm.interval.Dual` arithmetic on centred variables, the law's
 sample-and-hold error, and point values on the faces (:meth:`ReturnCertifier._slopes`). In
-numpy each such call costs about a millisecond of interpreter overhead whatever the number
-of boxes, and a proof makes hundreds of them in sequence.
+numpy each such call costs 2-4 ms of interpreter overhead whatever the number of boxes,
+and a proof makes hundreds of them in sequence.
 
-For a law generated from a declared model (:class:`~safemm.autolaw.AutoLaw`: an affine
-feedback under a soft clip) on a :class:`~safemm.declare.DeclaredSystem`, this module runs
-the same computation compiled: the system's instruction tape is interpreted by numba with
-the operations of :mod:`safemm.interval` one for one (ranges, interval derivatives, the
+On a :class:`~safemm.declare.DeclaredSystem` this module runs the same computation
+compiled, for two kinds of law (:func:`compiled_loop`):
+
+- a law generated from the model (:class:`~safemm.autolaw.AutoLaw`: an affine feedback
+  under a soft clip), written out here as :mod:`safemm.autolaw` writes it;
+- any other law written against ``ops`` that can be traced (:func:`trace`): its ``law``
+  and ``closed_loop`` become tapes of the operations :class:`~safemm.interval.Dual` and
+  ``DUAL_OPS`` would perform on it, in the same order.
+
+Numba interprets the tapes (the system's casadi tape for ``f``, the law's) with the
+operations of :mod:`safemm.interval` one for one: ranges, interval derivatives, the
 mean-value intersection of centred values, the ``JUMP`` derivative of undecided steps and
-selections), the law's affine map and soft clip as :mod:`safemm.autolaw` writes them, the
-sample-and-hold bound as :meth:`ReturnCertifier._sampling`, and the faces as
-:meth:`ReturnCertifier._slopes`. The tape is data, so one compiled interpreter serves every
-system (cached on disk by numba; nothing is generated per system).
+selections. It also computes the sample-and-hold bound as :meth:`ReturnCertifier._sampling`
+does, the faces as :meth:`ReturnCertifier._slopes` does, and the cell table's query. The
+tapes are data, so one compiled interpreter serves every system and law (cached on disk
+by numba; nothing is generated per system).
 
 Same results: every operation is the numpy path's, so the bounds agree with it up to the
 order of floating-point sums (a few ulps; ``tests/test_certify_kernel.py`` compares both
-paths on random boxes of three generated laws, and the certificates over whole runs). Both
-are padded by :data:`safemm.certify.PAD` for rounding. Where the numpy path would raise (a
-division by an interval holding 0, ``sqrt``, ``log`` or ``tan`` outside their domains, an
-operation on constants only) the kernel reports it and the caller runs the numpy path,
-which raises as before.
+paths operation by operation, on random boxes of three generated laws and of the boat's
+law, and on whole proofs). Both are padded by :data:`safemm.certify.PAD` for rounding.
+Where the numpy path would raise (a division by an interval holding 0, ``sqrt``, ``log``
+or ``tan`` outside their domains, an operation on constants only) or substitute the hover
+state (an input leaving ``U``), the kernel reports it and the caller runs the numpy path,
+which does as before.
 """
 
 from __future__ import annotations

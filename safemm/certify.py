@@ -170,8 +170,9 @@ class ReturnCertifier:
     """
 
     COMPILED = True
-    """Whether a generated law's closed loop runs compiled (:mod:`safemm._certify_kernel`;
-    the same bounds as the numpy path, which serves every other law)."""
+    """Whether a law's closed loop runs compiled where it can (:mod:`safemm._certify_kernel`:
+    a generated law, or a law traced to tapes, on a declared system); the bounds are the
+    numpy path's, which serves every other law."""
 
     def __init__(self, system, safety, unsafe, safe: Box, *, residual=None, tau: float = 0.05,
                  t_max: float = 10.0, coordinates: str = "law") -> None:
@@ -326,7 +327,7 @@ class ReturnCertifier:
         self.u_lo, self.u_hi = self.system.input_box.lo, self.system.input_box.hi
         from safemm._certify_kernel import compiled_loop
 
-        # a generated law's closed loop, compiled (same bounds; safemm._certify_kernel)
+        # the closed loop compiled where it can be (same bounds; safemm._certify_kernel)
         self._compiled = compiled_loop(self) if self.COMPILED else None
 
     def _jac(self, xlo, xhi, wlo, whi):
