@@ -1312,13 +1312,7 @@ class CompiledLoop:
         n, m = certifier.system.n, certifier.system.m
         f = _own
         if mode == MODE_AUTO:
-            from safemm.autolaw import KNEE
-
-            c = np.asarray(law.u_center, float)
-            lim = np.asarray(law.u_limit, float)
-            K = f(law.K, float)
-            auto = (K, f(law.u_e - c + K @ np.asarray(law.x_e, float)), f(law.u_e - c), f(c),
-                    f(lim), f(KNEE * lim))
+            auto = tuple(f(v) for v in law.affine_clip())
         else:
             auto = (np.zeros((m, n)),) + tuple(np.zeros(m) for _ in range(5))
         resid = (np.zeros(n) if certifier.residual is None
@@ -1395,14 +1389,14 @@ def compiled_loop(certifier) -> CompiledLoop | None:
     """The compiled closed loop of a certifier's feedback law on a declared system, else
     None (the numpy path serves it):
 
-    - an :class:`~safemm.autolaw.AutoLaw` of its own system: its law written out;
+    - an :class:`~safemm.autolaw.AutoLaw` of its own system: its law written out from
+      :meth:`~safemm.autolaw.AutoLaw.affine_clip` (not imported here: the generated laws
+      use the certifier, which uses this module);
     - any other law without a ``domain`` or ``input_bounds`` whose ``law`` and
       ``closed_loop`` (``open_loop`` under the law when it has one) trace to tapes
       (:func:`trace`: arithmetic and the ``ops`` functions, no branch on a value).
 
     Every operation of the system's ``f`` must be in :data:`SUPPORTED`."""
-    from safemm.autolaw import AutoLaw
-
     law, system = certifier.safety, certifier.system
     if not hasattr(system, "_tape") or getattr(law, "domain", None) is not None:
         return None
@@ -1411,8 +1405,8 @@ def compiled_loop(certifier) -> CompiledLoop | None:
         return None
     sys_tp, r_sys = enc
     n, m, p = system.n, system.m, system.p
-    if isinstance(law, AutoLaw):
-        if law.system is not system:
+    if hasattr(law, "affine_clip"):  # a generated law (safemm.autolaw.AutoLaw)
+        if getattr(law, "system", None) is not system:
             return None
         return CompiledLoop(certifier, MODE_AUTO, (sys_tp, _NO_TAPE, _NO_TAPE), r_sys)
     if hasattr(law, "input_bounds"):

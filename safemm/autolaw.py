@@ -217,6 +217,17 @@ class AutoLaw:
         jua = (1.0 + 1e-12) * slope[:, :, None] * np.abs(self.K)[None]
         return lo + c, hi + c, jua
 
+    def affine_clip(self):
+        """The law as compiled certificates write it (:mod:`safemm._certify_kernel`):
+        ``(K, v0, d, c, lim, knee)`` with input ``i`` equal to ``c_i + soft_clip(v0_i -
+        (K x)_i, lim_i, knee_i)`` on boxes (``v0 = u_e - c + K x_e``, the identity inside
+        the knee, as :meth:`law`), ``c_i + soft_clip(d_i - (K (x - x_e))_i, lim_i,
+        knee_i)`` at points (``d = u_e - c``), and :meth:`input_bounds` as here."""
+        c, lim = self.u_center, self.u_limit
+        K = np.asarray(self.K, float)
+        return (K, self.u_e - c + K @ np.asarray(self.x_e, float), self.u_e - c, c, lim,
+                KNEE * lim)
+
     def open_loop(self, x, u, w, ops):
         """``x' = f(x, u, w)``: the declared field."""
         return self.system.field(list(x), list(u), list(w), ops)
