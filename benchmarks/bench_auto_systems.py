@@ -36,12 +36,17 @@ def main() -> None:
         base = load_scenario(AUTO / f"{name}.toml")
         for seed in args.seeds:
             s = run_scenario(dataclasses.replace(base, seed=seed), progress=False)
-            m, t = s["modes"], s["solve_time_s"]
-            print(f"| {name} | {seed} | {'yes' if s['reached_goal'] else 'no'} | {s['steps']} | "
-                  f"{m['goal']} / {m['explore']} / {m['fallback']} | {s['unsafe_entries']} | "
-                  f"{s['containment']['violations']} of {s['containment']['checked']} | "
-                  f"{s['uncertified_fallback_steps']} | {1e3 * t['median']:.0f} / "
-                  f"{1e3 * t['p95']:.0f} |", flush=True)
+            print(row(name, seed, s), flush=True)
+
+
+def row(label: str, seed: int, s: dict) -> str:
+    """One table row of a run's summary ``s``."""
+    m, t = s["modes"], s["solve_time_s"]
+    return (f"| {label} | {seed} | {'yes' if s['reached_goal'] else 'no'} | {s['steps']} | "
+            f"{m['goal']} / {m['explore']} / {m['fallback']} | {s['unsafe_entries']} | "
+            f"{s['containment']['violations']} of {s['containment']['checked']} | "
+            f"{s['uncertified_fallback_steps']} | {1e3 * t['median']:.0f} / "
+            f"{1e3 * t['p95']:.0f} |")
 
 
 if __name__ == "__main__":

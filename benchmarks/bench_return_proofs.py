@@ -61,6 +61,8 @@ def _checks(names) -> None:
 
 
 def _runs(name, seeds) -> None:
+    from bench_auto_systems import row  # the same table row (this script's folder)
+
     from safemm import certify
     from safemm.loop import run_scenario
     from safemm.scenario import load_scenario
@@ -75,13 +77,7 @@ def _runs(name, seeds) -> None:
             certify.ReturnCertifier.COMPILED = compiled
             for seed in seeds:
                 s = run_scenario(dataclasses.replace(base, seed=seed), progress=False)
-                m, t = s["modes"], s["solve_time_s"]
-                print(f"| {'compiled' if compiled else 'numpy'} | {seed} | "
-                      f"{'yes' if s['reached_goal'] else 'no'} | {s['steps']} | {m['goal']} / "
-                      f"{m['explore']} / {m['fallback']} | {s['unsafe_entries']} | "
-                      f"{s['containment']['violations']} of {s['containment']['checked']} | "
-                      f"{s['uncertified_fallback_steps']} | {1e3 * t['median']:.0f} / "
-                      f"{1e3 * t['p95']:.0f} |", flush=True)
+                print(row("compiled" if compiled else "numpy", seed, s), flush=True)
     finally:
         certify.ReturnCertifier.COMPILED = before
 

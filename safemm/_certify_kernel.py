@@ -1321,6 +1321,7 @@ class CompiledLoop:
                   f(certifier.Ta), *auto, f(certifier.u_lo, float), f(certifier.u_hi, float),
                   float(getattr(law, "sample_dt", 0.0)), f(resid), int(mode))
         self.mode = mode
+        self._x_box = certifier._x_box  # the enclosures' x hulls, for a bound not tabulated
         self.tapes, self.R = tapes, int(R) + 1
         self.p = certifier.system.p
         self.gpi = np.asarray(certifier.system.gp_inputs, np.int64)
@@ -1361,12 +1362,10 @@ class CompiledLoop:
             # the bound's own query over the enclosures' hulls, then the kernel
             e_lo = zlo + tau[:, None] * np.minimum(a, 0.0)
             e_hi = zhi + tau[:, None] * np.maximum(b, 0.0)
-            c, r = 0.5 * (e_lo + e_hi), 0.5 * (e_hi - e_lo)
-            xc = self.P[0] + c @ self.P[1].T
-            xr = r @ self.P[2].T
+            x_lo, x_hi = self._x_box(e_lo, e_hi)
             gi = self.gpi
             wlo, whi = (np.array(v, float) for v in bound.box_bounds(  # writeable copies
-                (xc - xr)[:, gi], (xc + xr)[:, gi]))
+                x_lo[:, gi], x_hi[:, gi]))
             tab1, tab2 = _NO_TABLE
         st = slopes(zlo, zhi, a, b, tau, query, tab1, tab2, self.gpi, self.P, self.tapes, self.R,
                     float(pad), e_lo, e_hi, xlo, xhi, wlo, whi, g_l, g_u, valid)
