@@ -1,12 +1,14 @@
-"""The three declared systems of issue 21 with ``[safety] controller = "auto"`` over
-planner seeds: goal reached, steps, unsafe entries, containment violations, uncertified
-fallback steps, planning median and p95.
+"""The declared systems of issue 21 with a generated safety controller over planner
+seeds: goal reached, steps, unsafe entries, containment violations, uncertified fallback
+steps, planning median and p95.
 
-    python benchmarks/bench_auto_systems.py                      # all three, seeds 0-4
+    python benchmarks/bench_auto_systems.py                      # the three "auto" ones
     python benchmarks/bench_auto_systems.py --systems drag_di --seeds 0 1
+    python benchmarks/bench_auto_systems.py --systems skid puck  # the "auto-brake" ones
 
-The scenarios are ``tests/scenarios/auto/<system>.toml`` (their systems and truths in
-``tests/scenarios/auto/systems.py``).
+The scenarios are ``tests/scenarios/auto/<system>.toml`` (``controller = "auto"``) and
+``tests/scenarios/brake/<system>.toml`` (``controller = "auto-brake"``), their systems and
+truths in the ``systems.py`` beside them.
 """
 
 from __future__ import annotations
@@ -18,7 +20,16 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-AUTO = Path(__file__).resolve().parent.parent / "tests" / "scenarios" / "auto"
+SCENARIOS = Path(__file__).resolve().parent.parent / "tests" / "scenarios"
+FOLDERS = (SCENARIOS / "auto", SCENARIOS / "brake")
+
+
+def scenario_file(name: str) -> Path:
+    """``<folder>/<name>.toml`` of the first of :data:`FOLDERS` that has it."""
+    for folder in FOLDERS:
+        if (folder / f"{name}.toml").is_file():
+            return folder / f"{name}.toml"
+    raise SystemExit(f"no scenario {name!r} in {[str(f) for f in FOLDERS]}")
 
 
 def main() -> None:
@@ -33,7 +44,7 @@ def main() -> None:
           "violations | uncertified fallback | planning median / p95 (ms) |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name in args.systems:
-        base = load_scenario(AUTO / f"{name}.toml")
+        base = load_scenario(scenario_file(name))
         for seed in args.seeds:
             s = run_scenario(dataclasses.replace(base, seed=seed), progress=False)
             print(row(name, seed, s), flush=True)

@@ -51,7 +51,7 @@ from scipy.optimize import least_squares
 from safemm.box import Box
 from safemm.interval import NUMPY_OPS, Dual
 
-__all__ = ["AutoLaw", "ModalAutoLaw", "AutoLawError", "auto_law", "tuned_auto_law", "design",
+__all__ = ["AutoLaw", "ModalAutoLaw", "AutoLawError", "auto_law", "check_declared", "tuned_auto_law", "design",
            "probe_states", "velocity_like", "default_target", "CANDIDATES", "DAMPING", "SHARE",
            "KNEE"]
 
@@ -356,12 +356,13 @@ def _damped(poles, damping: float) -> bool:
 
 
 def design(a, b, state_scale, input_range, velocity, rho: float = 1.0,
-           damping: float = DAMPING):
+           damping: float = DAMPING, name: str = "auto"):
     """The LQR gain ``K`` (``(m, n)``) with well-damped poles (module docstring, step 5).
 
     ``Q = diag(1 / s^2)``, ``R = rho diag(1 / r^2)``; while a pole has ``|Im| > damping
     |Re|`` the velocity-like states' weights are multiplied by 4 (more damping), up to 12
-    times, then the position-like ones divided by 4. Raises :class:`AutoLawError` when the
+    times, then the position-like ones divided by 4. ``name``: the controller named in
+    messages. Raises :class:`AutoLawError` when the
     pair ``(A, B)`` is not stabilisable or no weights give well-damped poles."""
     s = np.asarray(state_scale, float)
     q0 = 1.0 / s ** 2
@@ -376,7 +377,7 @@ def design(a, b, state_scale, input_range, velocity, rho: float = 1.0,
             gain = _lqr(a, b, np.diag(q), r)
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise AutoLawError(
-                "controller = 'auto': the linearisation at the target is not stabilisable "
+                f"controller = {name!r}: the linearisation at the target is not stabilisable "
                 f"(the Riccati equation has no solution: {exc}); the system needs inputs that "
                 "reach every state near the target, or a hand-written law"
             ) from exc
@@ -384,14 +385,14 @@ def design(a, b, state_scale, input_range, velocity, rho: float = 1.0,
         last = poles
         if np.max(poles.real) >= -1e-6:
             raise AutoLawError(
-                "controller = 'auto': the linearisation at the target is not stabilisable "
+                f"controller = {name!r}: the linearisation at the target is not stabilisable "
                 f"(closed-loop poles {np.round(poles, 4).tolist()}); the system needs inputs "
                 "that reach every state near the target, or a hand-written law"
             )
         if _damped(poles, damping):
             return gain
     raise AutoLawError(
-        f"controller = 'auto': no LQR weights gave well-damped poles (|Im| <= {damping} |Re|); "
+        f"controller = {name!r}: no LQR weights gave well-damped poles (|Im| <= {damping} |Re|); "
         f"the last were {np.round(last, 4).tolist()}; write the law by hand"
     )
 
@@ -401,6 +402,25 @@ def _state_scale(system, scenario) -> np.ndarray:
     else 1 (state units)."""
     w = scenario.safe.hi - scenario.safe.lo
     return np.where(np.isfinite(w) & (w > 0), 0.25 * w, 1.0)
+
+
+def check_declared(system, name: str) -> None:
+    """Raise :class:`AutoLawError` (naming ``controller = name``) unless ``system`` is
+    declared with :func:`safemm.declare.declare` and its ``f`` uses only operations a
+    certified closed loop evaluates."""
+    if not hasattr(system, "function") or not hasattr(system, "field"):
+        raise AutoLawError(
+            f"controller = {name!r} needs a system declared with safemm.declare.declare; "
+            f"{system.name!r} is a {type(system).__name__}"
+        )
+    bad = system.field_unsupported() if hasattr(system, "field_unsupported") else []
+    if bad:
+        from safemm.declare import FIELD_OPS
+
+        raise AutoLawError(
+            f"controller = {name!r}: f of {system.name!r} uses {bad}, which a certified closed "
+            f"loop cannot evaluate; rewrite f with {sorted(FIELD_OPS)}"
+        )
 
 
 def auto_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0,
@@ -415,19 +435,7 @@ def auto_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0,
         a target outside the safe box or inside an unsafe one, no equilibrium input in
         ``U``, a linearisation that is not stabilisable.
     """
-    if not hasattr(system, "function") or not hasattr(system, "field"):
-        raise AutoLawError(
-            f"controller = 'auto' needs a system declared with safemm.declare.declare; "
-            f"{system.name!r} is a {type(system).__name__}"
-        )
-    bad = system.field_unsupported() if hasattr(system, "field_unsupported") else []
-    if bad:
-        from safemm.declare import FIELD_OPS
-
-        raise AutoLawError(
-            f"controller = 'auto': f of {system.name!r} uses {bad}, which a certified closed "
-            f"loop cannot evaluate; rewrite f with {sorted(FIELD_OPS)}"
-        )
+    check_declared(system, "auto")
     x_t = _target(system, scenario)
     full = scenario.safety.target is not None and len(scenario.safety.target) == system.n
     free = np.zeros(system.n, bool) if full else velocity_like(system)

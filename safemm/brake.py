@@ -22,7 +22,9 @@ states swept lie along the heading. Any other system, or any other object with a
   system obeys the model everywhere; a system written differently (``a - g a``) is
   refused, which is conservative, never unsound.
 
-Everything else is refused with one line saying what to use instead.
+Everything else is refused with one line saying what to use instead: for a declared
+system that can stop, ``controller = "auto-brake"`` (:mod:`safemm.autobrake`) derives a
+brake and its stopping certificate from ``f`` itself (:mod:`safemm.settle`).
 """
 
 from __future__ import annotations
@@ -35,9 +37,10 @@ from safemm.box import Box
 
 __all__ = ["Brake", "brake_refusal", "car_layout"]
 
-_ALTERNATIVE = ("use controller = 'auto' (a certified feedback law generated from the "
-                "declared model), a feedback law (hold = 'continuous'), or [safety] "
-                "certify = false")
+_ALTERNATIVE = ("use controller = 'auto-brake' (a brake and its stopping certificate "
+                "generated from the declared model, for systems that can stop), 'auto' (a "
+                "certified station-keeping law), a feedback law (hold = 'continuous'), or "
+                "[safety] certify = false")
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,13 @@ Step-held brakes (``hold = "step"``, :class:`~safemm.safety.Brake`)
     (the box widened by the stopping distance along the heading range) holds every future
     state, and is found self-consistently with the bound of ``g`` over itself.
 
-Both certificates hold under the two assumptions of :mod:`safemm.reach`: the unknown
+Brakes generated from a declared model (:class:`~safemm.autobrake.BrakeLaw`, ``settles``)
+    Velocity-like states driven to 0, positions free: the closed loop has a rest set, no
+    invariant box. :mod:`safemm.settle` bounds the scale of the velocities by shells in
+    which it provably contracts, and the positions' creep by its integral; the stopping
+    regions hold every future state.
+
+The certificates hold under the two assumptions of :mod:`safemm.reach`: the unknown
 function lies inside the bound's band, and the plant follows eq. (2) up to the
 ``residual``. Every enclosure (not samples) is checked against every unsafe box.
 """
@@ -187,7 +193,8 @@ class ReturnCertifier:
             raise ValueError(f"t_max must be positive, got {t_max!r}")
         self.tau = float(tau)
         self.t_max = float(t_max)
-        self.kind = "law" if hasattr(safety, "closed_loop") else (
+        self.kind = "settle" if getattr(safety, "settles", False) else (
+            "law" if hasattr(safety, "closed_loop") else
             "brake" if hasattr(safety, "stopping") else None
         )
         if self.kind is None:
@@ -1050,9 +1057,36 @@ class ReturnCertifier:
         r_hi[3] = max(hi[3], 0.0) if w_lo >= 0 else v_max
         return r_lo, r_hi
 
+    # -- brakes generated from a declared model ------------------------------------------
+    def _certify_settle(self, bound, lo, hi, sets: bool = True) -> list[ReturnCertificate]:
+        """The stopping regions of a :class:`~safemm.autobrake.BrakeLaw`
+        (:func:`safemm.settle.settle`): certified when every region lies in the safe box
+        and avoids the unsafe boxes (``sets``; without, only that the brake stops); the
+        certificate's ``final`` is the regions' hull (every state after the box)."""
+        from safemm.settle import settle
+
+        n = self.system.n
+        got = settle(self.safety, bound, lo, hi, unsafe=self.unsafe,
+                     safe=self.safe if sets else None, sampling_gain=self._sampling_gain,
+                     residual=self.residual)
+        out = []
+        e = np.zeros((0, n))
+        for i, (why, rlo, rhi) in enumerate(got):
+            if why:
+                out.append(_failed(n, why))
+                continue
+            final = Box(np.minimum(rlo.min(axis=0), lo[i]), np.maximum(rhi.max(axis=0), hi[i]))
+            out.append(ReturnCertificate(True, "", np.zeros(1), lo[i][None], hi[i][None], e, e,
+                                         final))
+        return out
+
     def tube(self, bound, x, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """A sound box of the states ``t`` seconds after the point ``x`` under a feedback
         law (no invariance required), or None when the tube cannot be computed."""
+        if self.kind == "settle":
+            got = self._certify_settle(bound, np.asarray(x, float)[None],
+                                       np.asarray(x, float)[None], sets=False)[0]
+            return (got.final.lo, got.final.hi) if got.certified else None
         if self.kind != "law":
             raise TypeError("tube() is for feedback laws; a brake's step is a held input")
         k = max(1, int(np.ceil(t / self.tau)))
@@ -1100,6 +1134,8 @@ class ReturnCertifier:
             if self.kind == "law":
                 r = None if rank is None else rank[idx]
                 got = self._certify_law(bound, lo[idx], hi[idx], rank=r)
+            elif self.kind == "settle":
+                got = self._certify_settle(bound, lo[idx], hi[idx])
             else:
                 got = self._certify_brake(bound, lo[idx], hi[idx])
             for i, c in zip(idx, got):

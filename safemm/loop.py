@@ -501,7 +501,8 @@ def _hover_target(scn, margin: float) -> np.ndarray:
 def _make_safety(scn, system, gp, plant, own_plant=True):
     """The scenario's safety controller, fixed for the whole run: one generated from the
     declared model (``safety.controller = "auto"``, :func:`safemm.autolaw.tuned_auto_law`,
-    scored by :func:`_auto_score`), a user's
+    scored by :func:`_auto_score`; ``"auto-brake"``, :func:`safemm.autobrake.brake_law`),
+    a user's
     (``safety.controller``, :func:`safemm.safety.user_safety`; an ODE plant built here
     samples a feedback law every ``sample_dt``), or the built-in one: the quadrotor's
     hover target (``safety.target``, else :func:`_hover_target`) and its wind
@@ -513,6 +514,12 @@ def _make_safety(scn, system, gp, plant, own_plant=True):
         dt = getattr(plant, "policy_dt", None) or getattr(plant, "dt", None) or 0.01
         law, _ = tuned_auto_law(system, scn, gp, _auto_score(scn, system, gp), sample_dt=dt)
         return user_safety(law, system, scn, gp)
+    if scn.safety.controller == "auto-brake":
+        from safemm.autobrake import brake_law
+        from safemm.safety import user_safety
+
+        dt = getattr(plant, "policy_dt", None) or getattr(plant, "dt", None) or 0.01
+        return user_safety(brake_law(system, scn, gp, sample_dt=dt), system, scn, gp)
     if scn.safety.controller is not None:
         from safemm.safety import user_safety
         from safemm.scenario import load_user_object

@@ -24,7 +24,16 @@ HINTS = (
      "the law's inputs leave U on the way back: start nearer the target or widen the input box"),
     ("no enclosure verified",
      "lower [safety] tau (shorter sub-steps of the return tube)"),
-    ("brake", "use controller = 'auto' or a feedback law"),
+    ("brake cannot be shown to stop",
+     "the GP band lets the unknown take the brake's authority at those speeds: narrow the "
+     "band (initial_observations, gp.sigma_f, gp.beta) or widen the input box"),
+    ("stopping region meets an unsafe box",
+     "the brake's stopping distance reaches an unsafe box: give the unsafe boxes more room "
+     "or start slower"),
+    ("stopping region leaves the safe box",
+     "the brake's stopping distance leaves the safe box: widen the safe box along the "
+     "positions and velocities the stop sweeps"),
+    ("brake", "use controller = 'auto', 'auto-brake' or a feedback law"),
     ("unbounded", "the box is unbounded: bound the safe box"),
 )
 """``(fragment of a certifier reason, what to change)`` pairs, first match wins."""

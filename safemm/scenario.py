@@ -112,9 +112,10 @@ class ScenarioTypeError(ScenarioError, TypeError):
 # User objects: "path/to/file.py:attribute" or "module:attribute"
 # ---------------------------------------------------------------------------------------
 
-AUTO_CONTROLLERS = ("auto",)
-"""``[safety] controller`` values that generate the law from the declared model
-(:mod:`safemm.autolaw`) instead of naming a user object."""
+AUTO_CONTROLLERS = ("auto", "auto-brake")
+"""``[safety] controller`` values that generate the law from the declared model instead
+of naming a user object: a station-keeping law (:mod:`safemm.autolaw`) or a brake
+(:mod:`safemm.autobrake`)."""
 
 _USER_MODULES: dict = {}
 """Modules loaded from files, by (resolved path, modification time): a scenario's system,
@@ -634,7 +635,9 @@ class SafetyConfig:
     or ``"module:attr"``: a controller object (it has a ``hold`` attribute) or a factory
     ``f(system, scenario, gp) -> controller`` (:func:`safemm.safety.user_safety`);
     ``"auto"``: a saturated LQR station keeping generated from the declared model
-    (:mod:`safemm.autolaw`, at ``target``). None: the system's built-in controller."""
+    (:mod:`safemm.autolaw`, at ``target``); ``"auto-brake"``: a brake generated from it
+    that stops wherever the system is, for systems that can be held at rest whatever the
+    unknown (:mod:`safemm.autobrake`). None: the system's built-in controller."""
 
     def __post_init__(self) -> None:
         if not all(isinstance(v, bool) for v in (self.certify, self.library, self.climb)):

@@ -58,7 +58,7 @@ def test_the_car_layout_is_recognised_symbolically():
 def test_a_rover_laid_out_otherwise_is_refused_in_one_line():
     with pytest.raises(ValueError, match="the brake certificate assumes the car's model") as e:
         ReturnCertifier(rover(), Brake(H, U), (), Box(np.full(4, -9.0), np.full(4, 9.0)))
-    assert "\n" not in str(e.value) and "controller = 'auto'" in str(e.value)
+    assert "\n" not in str(e.value) and "controller = 'auto-brake'" in str(e.value)
     with pytest.raises(ValueError, match="OwnBrake with a 'stopping' bound is not certified"):
         ReturnCertifier(KinematicBicycle(), OwnBrake(), (), Box(np.full(4, -9.0), np.full(4, 9.0)))
 

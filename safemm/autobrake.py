@@ -1,0 +1,200 @@
+"""A brake generated from a declared model (``[safety] controller = "auto-brake"``).
+
+Where ``"auto"`` (:mod:`safemm.autolaw`) holds the system at one station, a brake stops
+it wherever it is: the velocity-like states (units with ``/s``,
+:func:`~safemm.autolaw.velocity_like`) are driven to 0 and the position-like ones are left
+free. :func:`brake_law` builds it from the declared ``f``; it applies only to systems
+that *can stop*:
+
+1. **Rest input** ``u_r``: the input in ``U`` that holds the system at rest at one point
+   (bounded least squares at the safe box's centre, the GP mean fed forward), then
+   checked *symbolically*: ``f(p, 0, u_r, w)`` must simplify to 0 (casadi) for every
+   position ``p`` and every value ``w`` of the unknown functions. A system whose unknown
+   acts at rest (a force field, a draught: ``v' = u + F(p)``) cannot be held at rest by
+   any brake for every ``F`` in the GP band, and is refused in one line naming the state
+   and the expression (use ``"auto"`` there).
+2. **Gain**: LQR on the velocity-like subsystem ``(A_vv, B_v)`` of the linearisation at
+   that point (:func:`~safemm.autolaw.design`, Bryson weights, any stable poles: step 4
+   checks what the certificate needs); the position
+   columns of ``K`` are 0, so an input that does not act on a velocity (a steering angle)
+   stays at its rest value.
+3. **Saturation** as in ``"auto"``: ``u = c + soft_clip(u_r - c - K_v v)`` inside ``U``;
+   at ``v = 0`` it is exactly ``u_r`` (the soft clip is the identity inside its knee).
+4. **Coordinates** ``z_s = T_v v`` in which the linear velocity loop ``A_vv - B_v K_v``
+   has a Hurwitz Metzler part (the identity when it has one already, else its real modal
+   basis), and a shape ``s > 0`` with ``M s < 0`` (``M`` that Metzler part), the box
+   ``|z_s| <= sigma s`` contracting at every scale ``sigma``.
+
+The brake is certified by :mod:`safemm.settle` (its stopping regions, sound for every
+unknown function inside the GP band). It is a :class:`~safemm.autolaw.AutoLaw` (the
+law protocol of :mod:`safemm.safety`, sampled every ``sample_dt``) with
+:attr:`BrakeLaw.settles` set, which tells :class:`~safemm.certify.ReturnCertifier` to
+certify its stopping regions instead of an invariant box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import least_squares
+
+from safemm.autolaw import (
+    KNEE,
+    SHARE,
+    AutoLaw,
+    AutoLawError,
+    _jacobians,
+    _state_scale,
+    check_declared,
+    default_target,
+    design,
+    velocity_like,
+)
+from safemm.certify import real_eigenbasis
+
+__all__ = ["BrakeLaw", "brake_law", "rest_refusal"]
+
+NAME = "auto-brake"
+"""The ``[safety] controller`` value of this module."""
+ROUNDINGS = (None, 12, 9, 6)
+"""Decimals the least-squares rest input is rounded to before the symbolic rest check
+(None: as solved, components below ``1e-9`` of ``U``'s half-range set to 0)."""
+
+
+@dataclass(frozen=True, eq=False)
+class BrakeLaw(AutoLaw):
+    """A saturated LQR brake on the velocity-like states of a declared system (module
+    docstring). ``x_e`` is the linearisation point (the position-like states there do
+    not enter the law), ``u_e`` the rest input ``u_r``. Compared by identity."""
+
+    velocity: np.ndarray | None = None
+    """Which states are velocity-like (driven to 0), ``(n,)`` booleans."""
+    coords: np.ndarray | None = None
+    """``T_v``: the contraction coordinates ``z_s = T_v v`` of the velocity-like states,
+    ``(n_v, n_v)`` (1 per state unit)."""
+    shape: np.ndarray | None = None
+    """``s``: the contracting box ``|z_s| <= sigma s``'s shape, ``(n_v,)`` positive."""
+
+    settles = True
+    """Certified by its stopping regions (:mod:`safemm.settle`), not an invariant box."""
+
+    @property
+    def rest_input(self) -> np.ndarray:
+        """``u_r``: the input at rest, ``(m,)``."""
+        return np.asarray(self.u_e, float)
+
+
+def rest_refusal(system, u_r, velocity) -> str | None:
+    """None when ``f(p, 0, u_r, w)`` simplifies to 0 for every position ``p`` and every
+    ``w`` (casadi, symbolically), else the first component that does not, in one line.
+    The check is structural: a field that is 0 at rest only after an identity casadi does
+    not apply (``sin(p)^2 + cos(p)^2 - 1``) is refused, which is conservative."""
+    xs = ca.SX.sym("x", system.n)
+    ws = ca.SX.sym("w", system.p)
+    vel = np.asarray(velocity, bool)
+    x_rest = ca.vertcat(*[ca.SX(0) if vel[i] else xs[i] for i in range(system.n)])
+    f = system.function(x_rest, ca.DM(np.asarray(u_r, float)), ws)
+    for i in range(system.n):
+        e = ca.simplify(f[i])
+        if e.is_zero():
+            continue
+        name = system.state_names[i]
+        if ca.depends_on(e, ws):
+            return (f"the unknown {list(system.disturbance_names)} acts at rest: {name}' = {e} "
+                    f"at zero velocity, so no brake holds the {system.name} at rest for every "
+                    "value in the GP band; use controller = 'auto' (a station-keeping law)")
+        return (f"no constant input holds the {system.name} at rest everywhere: {name}' = {e} "
+                "at zero velocity; use controller = 'auto' (a station-keeping law)")
+    return None
+
+
+def _rest_input(system, x_r, w_ff, box, scale, vel) -> np.ndarray:
+    """``u_r`` (module docstring, step 1)."""
+    c = 0.5 * (box.lo + box.hi)
+    half = 0.5 * (box.hi - box.lo)
+    sol = least_squares(lambda u: system.f(x_r, u, w_ff) / scale, c, bounds=(box.lo, box.hi),
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    why = None
+    for dec in ROUNDINGS:
+        u = np.where(np.abs(sol.x) <= 1e-9 * half, 0.0, sol.x) if dec is None else np.round(
+            sol.x, dec)
+        why = rest_refusal(system, u, vel)
+        if why is None:
+            break
+    if why is not None:
+        raise AutoLawError(f"controller = {NAME!r}: {why}")
+    off = np.abs(u - c) / (SHARE * half)
+    if np.any(off >= KNEE):
+        j = int(np.argmax(off))
+        raise AutoLawError(
+            f"controller = {NAME!r}: rest needs {system.input_names[j]} = {u[j]:.4g}, within "
+            f"{100 * (1 - KNEE):.0f} % of the edge of U [{box.lo[j]:g}, {box.hi[j]:g}]: no "
+            "authority is left to brake; widen the input box"
+        )
+    return u
+
+
+def _contraction(a_cl, scale_v):
+    """``(T_v, s)`` of the module docstring (step 4) for the linear velocity loop
+    ``a_cl``; :class:`AutoLawError` when no real basis makes its Metzler part Hurwitz."""
+    def metzler(m):
+        out = np.abs(m)
+        np.fill_diagonal(out, np.diag(m))
+        return out
+
+    nv = len(a_cl)
+    candidates = [np.eye(nv)]
+    lam, vec = np.linalg.eig(a_cl)
+    v = real_eigenbasis(lam, vec)
+    v = v / np.max(np.abs(v) / scale_v[:, None], axis=0)
+    candidates.append(np.linalg.inv(v))
+    for t in candidates:
+        m = metzler(t @ a_cl @ np.linalg.inv(t))
+        if np.max(np.linalg.eigvals(m).real) < -1e-9:
+            s = np.linalg.solve(-m, np.abs(t) @ scale_v)
+            if np.all(s > 0):
+                return t, s
+    raise AutoLawError(
+        f"controller = {NAME!r}: the brake's velocity loop (poles "
+        f"{np.round(np.linalg.eigvals(a_cl), 4).tolist()}) has no contracting box in the "
+        "states' or its modal coordinates; use controller = 'auto'"
+    )
+
+
+def brake_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0) -> BrakeLaw:
+    """The ``[safety] controller = "auto-brake"`` law of ``system`` (module docstring).
+
+    Raises
+    ------
+    AutoLawError
+        In one line naming the value and what to change: a system not declared, no
+        velocity-like state, a system that cannot be held at rest (its unknown acts at
+        rest), a rest input at the edge of ``U``, a velocity loop that is not
+        stabilisable or has no contracting box.
+    """
+    check_declared(system, NAME)
+    vel = velocity_like(system)
+    if not vel.any():
+        raise AutoLawError(
+            f"controller = {NAME!r}: no state of {system.name!r} is velocity-like (a unit with "
+            f"'/s', states {list(system.state_units)}): there is nothing to brake; use "
+            "controller = 'auto'"
+        )
+    scale = _state_scale(system, scenario)
+    x_r = default_target(system, scenario.safe, scenario.x0)
+    gi = list(system.gp_inputs)
+    w_ff = np.asarray(gp.predict(x_r[gi][None])[0], float).reshape(system.p)
+    box = scenario.input_box
+    u_r = _rest_input(system, x_r, w_ff, box, scale, vel)
+    a, b, bw = _jacobians(system, x_r, u_r, w_ff)
+    iv = np.flatnonzero(vel)
+    a_vv, b_v = a[np.ix_(iv, iv)], b[iv]
+    k_v = design(a_vv, b_v, scale[iv], SHARE * 0.5 * (box.hi - box.lo), np.ones(len(iv), bool),
+                 rho, np.inf, name=NAME)  # any stable poles: step 4 decides
+    gain = np.zeros((system.m, system.n))
+    gain[:, iv] = k_v
+    t_v, s = _contraction(a_vv - b_v @ k_v, scale[iv])
+    return BrakeLaw(system, x_r, u_r, w_ff, gain, a, b, bw, box, float(sample_dt),
+                    tuple(float(v) for v in scale), velocity=vel, coords=t_v, shape=s)

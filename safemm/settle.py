@@ -1,0 +1,216 @@
+"""Stopping regions of a brake on a declared model (:class:`~safemm.autobrake.BrakeLaw`).
+
+A brake drives the velocity-like states ``v`` to 0 and leaves the position-like states
+``p`` free, so its closed loop ``x' = G(x, w) = f(x, pi(x), w)`` has a rest *set* (every
+``p`` with ``v = 0``), not an equilibrium: no box around one point is forward invariant,
+and a held-input tube under a smooth ``f`` never closes (the speed decays, the positions
+creep for ever). The certificate bounds the creep instead.
+
+Rest is checked at design (:func:`safemm.autobrake.rest_refusal`): ``G(p, 0, w) = 0`` for
+every ``p`` and every ``w``. So along the segment from ``(p, 0)`` to ``(p, v)``
+
+    G(p, v, w) = [int_0^1 dG/dv (p, theta v, w) dtheta] v                    (mean value)
+
+exactly, with the integral inside the interval Jacobian of ``G`` over any box holding the
+segment (and every ``w`` of the GP band over it). In the brake's coordinates
+``z_s = T_v v`` let ``sigma = max_i |z_s,i| / s_i`` (the scale of the state in the
+contracting box ``|z_s| <= sigma s``). Over a *shell* of scales ``sigma in [rho_{k+1},
+rho_k]`` (``rho_k = rho_0 q^k``, ``rho_0`` the box's own scale) with the Jacobian ``J``
+enclosed over the region ``R_k = P(D) x {|z_s| <= rho_{k-1} s}``:
+
+- on the face ``z_s,i = sigma s_i`` of the current box,
+  ``z_s,i' <= (M s)_i sigma + e_i sigma`` with ``M`` the Metzler upper bound of
+  ``T_v J_vv T_v^-1`` (diagonal upper ends, off-diagonal magnitudes) and ``e`` the
+  sample-and-hold error (below), so ``d sigma / dt <= -lambda_k sigma`` with
+  ``lambda_k = -max_i ((M s)_i + e_i) / s_i``, which must be positive;
+- the positions move at ``|p'| <= N_k sigma``, ``N_k = |J_pv| |T_v^-1| s`` plus the
+  sampling error's share, so the shell adds at most ``N_k (rho_k - rho_{k+1}) /
+  lambda_k`` to them (``int sigma dt <= -int d sigma / lambda_k``); below the last shell
+  the tail adds ``N_K rho_K / lambda_K``.
+
+The drifts summed, ``D``, must be at most the drift the regions ``P(D) = [p_lo - D, p_hi +
+D]`` assumed (a fixed point, found by growing ``D``). Every future state then lies in one
+of the boxes ``P(D_{<=k}) x {|z_s| <= rho_k s}`` (its positions moved at most the drift of
+the shells passed), which must lie in the safe box and avoid every unsafe box.
+
+The plant samples the law every ``dt = sample_dt``: ``|f(x, pi(x_k)) - f(x, pi(x))| <=
+S sup |x'|`` (``S = dt |df/du| |dpi/dx|``, :meth:`~safemm.certify.ReturnCertifier.
+_sampling_gain`), ``sup |x'| <= (I - S)^-1 A sigma_max`` with ``A = |J_xv| |T_v^-1| s``,
+and ``sigma_max``, the largest scale since the sample, is at most ``gamma sigma`` with
+``gamma = 1 / (1 - dt beta)``, ``beta`` the largest rate of ``sigma`` per
+``sigma_max``. Shell ``k`` encloses its Jacobian over scales up to ``rho_{k-1} =
+rho_k / q`` so that ``gamma <= 1 / q`` keeps the sample's state inside it.
+
+Assumptions: the unknown function lies inside the bound's band (as everywhere), and the
+plant follows ``f`` exactly (a model-error bound acts at rest, so a brake with a
+``residual`` is refused).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safemm.interval import DUAL_OPS, variables
+from safemm.reach import intersects_any
+
+__all__ = ["settle", "Q", "SHELLS"]
+
+Q = 0.6
+"""Ratio of successive shells' scales."""
+SHELLS = 30
+"""Shells before the tail (``Q ** SHELLS`` is ``2e-7``)."""
+ROUNDS = 10
+"""Rounds of the drift's fixed point before a box is refused."""
+GROW = 1.5
+"""Factor on the drift found when a round's assumption was too small."""
+TINY = 1e-12
+"""Smallest scale of a box (a box at rest still gets shells)."""
+PAD = 1e-9
+"""Relative margin on the contraction rate (rounding is not directed)."""
+
+
+def _metzler_up(c, r):
+    """Upper Metzler bound of the interval matrices ``c +- r`` (``(N, k, k)``): the upper
+    end on the diagonal, the largest magnitude off it."""
+    out = np.abs(c) + r
+    k = c.shape[-1]
+    idx = np.arange(k)
+    out[:, idx, idx] = c[:, idx, idx] + r[:, idx, idx]
+    return out
+
+
+def _rates(law, xlo, xhi, wlo, whi, sampling_gain, first):
+    """Per region (``(M, n)`` boxes and their ``w`` bounds): the contraction rate
+    ``lambda`` ``(M,)`` (``-inf`` where the bounds do not hold) and the positions' rate
+    per unit of scale ``N`` ``(M, n_p)``. ``first``: the regions of shell 0 (their
+    sample's state lies in them; later shells need ``gamma <= 1 / Q``)."""
+    n = xlo.shape[1]
+    vel = np.asarray(law.velocity, bool)
+    iv, ip = np.flatnonzero(vel), np.flatnonzero(~vel)
+    t = np.asarray(law.coords, float)
+    ta, tia = np.abs(t), np.abs(np.linalg.inv(t))
+    s = np.asarray(law.shape, float)
+    var = variables(np.concatenate([xlo, wlo], 1), np.concatenate([xhi, whi], 1))
+    with np.errstate(all="ignore"):
+        out = law.closed_loop(var[:n], var[n:], DUAL_OPS)
+        glo = np.stack([o.glo[:, :n] for o in out], axis=1)
+        ghi = np.stack([o.ghi[:, :n] for o in out], axis=1)
+        jc, jr = 0.5 * (glo + ghi), 0.5 * (ghi - glo)
+        jabs = np.maximum(np.abs(glo), np.abs(ghi))
+        ti = np.linalg.inv(t)
+        cz = np.einsum("ij,njk,kl->nil", t, jc[:, iv][:, :, iv], ti)
+        rz = np.einsum("ij,njk,kl->nil", ta, jr[:, iv][:, :, iv], tia)
+        m_up = _metzler_up(cz, rz)
+        sv = tia @ s  # |v| per unit of scale
+        a = jabs[:, :, iv] @ sv  # |G| per unit of scale (mean value from rest)
+        gain = sampling_gain(xlo, xhi, wlo, whi)
+        eye = np.eye(n)
+        x_rate = np.linalg.solve(eye - gain, a[..., None])[..., 0]
+        ok = (np.max(np.sum(gain, axis=2), axis=1) < 1.0) & np.all(x_rate >= a - 1e-12, axis=1)
+        beta = np.max((x_rate[:, iv] @ ta.T) / s, axis=1)
+        dt = float(law.sample_dt)
+        ok &= dt * beta < 1.0
+        gamma = 1.0 / np.maximum(1.0 - dt * beta, 1e-300)
+        ok &= first | (gamma <= 1.0 / Q)
+        err = np.einsum("nij,nj->ni", gain, x_rate) * gamma[:, None]
+        rate = (np.einsum("nij,j->ni", m_up, s) + err[:, iv] @ ta.T) / s
+        lam = -np.max(rate, axis=1)
+        lam = lam - PAD * (1.0 + np.max(np.abs(m_up), axis=(1, 2)))
+        drift = jabs[:, ip][:, :, iv] @ sv + err[:, ip]
+    ok &= np.isfinite(lam) & np.all(np.isfinite(drift), axis=1)
+    return np.where(ok, lam, -np.inf), drift
+
+
+def settle(law, bound, lo, hi, *, unsafe=(), safe=None, sampling_gain, residual=None):
+    """Stopping regions of the brake ``law`` from the boxes ``[lo, hi]`` (``(N, n)``)
+    under ``bound`` (module docstring).
+
+    ``sampling_gain(xlo, xhi, wlo, whi) -> (M, n, n)``: ``dt |df/du| |dpi/dx|`` over
+    boxes. ``safe`` (a :class:`~safemm.box.Box`) and ``unsafe``: the regions must lie in
+    the one and avoid the others (``safe=None``: no set is checked, for a prediction).
+
+    Returns
+    -------
+    list of (str, ndarray, ndarray)
+        Per box the reason it is not certified (``""`` when it is) and the regions'
+        corners ``(L, n)`` that hold every future state (None when not certified).
+    """
+    lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
+    n_box, n = lo.shape
+    if residual is not None and np.any(np.asarray(residual, float) > 0):
+        why = ("a brake cannot be shown to stop under a model-error bound (planner.residual "
+               "acts at rest); use controller = 'auto'")
+        return [(why, None, None)] * n_box
+    vel = np.asarray(law.velocity, bool)
+    iv, ip = np.flatnonzero(vel), np.flatnonzero(~vel)
+    gi = list(law.system.gp_inputs)
+    t = np.asarray(law.coords, float)
+    s = np.asarray(law.shape, float)
+    sv = np.abs(np.linalg.inv(t)) @ s
+    zc = (0.5 * (lo + hi))[:, iv] @ t.T
+    zr = (0.5 * (hi - lo))[:, iv] @ np.abs(t).T
+    rho0 = np.maximum(np.max((np.abs(zc) + zr) / s, axis=1), TINY)
+    levels = rho0[:, None] * Q ** np.arange(SHELLS + 1)  # (N, L): rho_0 ... rho_K
+    n_lev = levels.shape[1]
+    region_lev = levels[:, np.r_[0, 0:n_lev - 1]]  # shell k's Jacobian: scales to rho_{k-1}
+    first = np.zeros((n_box, n_lev), bool)
+    first[:, 0] = True
+    widths = np.concatenate([levels[:, :-1] - levels[:, 1:], levels[:, -1:]], axis=1)
+    d = np.zeros((n_box, len(ip)))
+    reason = [""] * n_box
+    open_ = np.ones(n_box, bool)
+    d_cum = np.zeros((n_box, n_lev, len(ip)))
+    for _ in range(ROUNDS):
+        i = np.flatnonzero(open_)
+        if not len(i):
+            break
+        xlo = np.empty((len(i), n_lev, n))
+        xhi = np.empty_like(xlo)
+        xlo[:, :, ip] = (lo[i][:, ip] - d[i])[:, None]
+        xhi[:, :, ip] = (hi[i][:, ip] + d[i])[:, None]
+        half = region_lev[i][..., None] * sv
+        xlo[:, :, iv], xhi[:, :, iv] = -half, half
+        flo, fhi = xlo.reshape(-1, n), xhi.reshape(-1, n)
+        wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(flo[:, gi], fhi[:, gi]))
+        lam, drift = _rates(law, flo, fhi, wlo, whi, sampling_gain, first[i].reshape(-1))
+        lam = lam.reshape(len(i), n_lev)
+        drift = drift.reshape(len(i), n_lev, len(ip))
+        stops = np.all(lam > 0, axis=1)
+        for j in np.flatnonzero(~stops):
+            k = int(np.argmax(~(lam[j] > 0)))
+            reason[i[j]] = (
+                f"the brake cannot be shown to stop: its closed loop does not contract at "
+                f"velocity-like states up to {np.round(region_lev[i[j], k] * sv, 4).tolist()} "
+                "(the GP band, the sampling or the soft clip at those speeds)")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cum = np.cumsum(drift * (widths[i] / np.where(lam > 0, lam, np.nan))[..., None],
+                            axis=1)
+        total = cum[:, -1]
+        fits = stops & np.all(total <= d[i] * (1.0 + 1e-12), axis=1)
+        d_cum[i[fits]] = cum[fits]
+        open_[i[~stops | fits]] = False
+        grow = stops & ~fits
+        d[i[grow]] = np.maximum(d[i[grow]], GROW * total[grow] + TINY * (1.0 + np.abs(lo[i[grow]][:, ip])))
+    for j in np.flatnonzero(open_):
+        reason[j] = "the brake's stopping region did not settle (its drift kept growing)"
+    out = []
+    for j in range(n_box):
+        if reason[j]:
+            out.append((reason[j], None, None))
+            continue
+        rlo = np.empty((n_lev, n))
+        rhi = np.empty_like(rlo)
+        rlo[:, ip] = lo[j, ip] - d_cum[j]
+        rhi[:, ip] = hi[j, ip] + d_cum[j]
+        rlo[:, iv] = -levels[j][:, None] * sv
+        rhi[:, iv] = levels[j][:, None] * sv
+        if safe is not None:
+            if not (np.all(rlo >= safe.lo) and np.all(rhi <= safe.hi)):
+                out.append(("the brake's stopping region leaves the safe box", None, None))
+                continue
+            hit = intersects_any(rlo, rhi, tuple(unsafe))
+            if np.any(hit):
+                out.append(("the brake's stopping region meets an unsafe box", None, None))
+                continue
+        out.append(("", rlo, rhi))
+    return out

@@ -1,0 +1,205 @@
+"""A brake generated from the declared model (``[safety] controller = "auto-brake"``,
+issue 21): built for systems that can stop (laid out unlike the car), refused in one
+line for systems that cannot, its stopping regions checked by Monte Carlo (2,000
+trajectories each, every unknown function inside the band, the law sampled as the plant
+samples it: 0 escapes), and a whole run on the ODE plant with both loggers."""
+
+import dataclasses
+import sys
+import types
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from safemm.autobrake import BrakeLaw, brake_law, rest_refusal
+from safemm.autolaw import AutoLawError
+from safemm.box import Box
+from safemm.certify import ReturnCertifier
+from safemm.declare import declare
+from safemm.interval import NUMPY_OPS
+from safemm.logging.replay import read_run
+from safemm.planner import Planner
+from safemm.reach import IntervalBound
+from safemm.scenario import load_scenario
+from safemm.settle import settle
+
+BRAKE = Path(__file__).parent / "scenarios" / "brake"
+sys.path.insert(0, str(BRAKE))
+import systems  # noqa: E402  (tests/scenarios/brake/systems.py)
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _fake_run import rrd_verify  # noqa: E402
+from _logged_run import run_logged  # noqa: E402
+
+SAFE = {"skid": Box([-2.5, -1.0, -10.0, -10.0], [2.5, 1.0, 10.0, 10.0]),
+        "puck": Box([-10.0, -10.0, -2.5, -2.5], [10.0, 10.0, 2.5, 2.5])}
+BAND = IntervalBound(np.array([0.0]), np.array([0.5]))
+"""The unknown share of push lost, anywhere in [0, 0.5]."""
+
+
+def _scenario(system, safe, unsafe=()):
+    return types.SimpleNamespace(x0=np.zeros(system.n), safe=safe, unsafe=tuple(unsafe),
+                                 input_box=system.input_box,
+                                 safety=types.SimpleNamespace(target=None))
+
+
+def _gp(system, w=0.25):
+    return types.SimpleNamespace(predict=lambda z: (np.full((len(z), system.p), w),
+                                                    np.zeros((len(z), system.p))))
+
+
+def _law(name):
+    system = getattr(systems, name)
+    return brake_law(system, _scenario(system, SAFE[name]), _gp(system), sample_dt=0.01)
+
+
+def test_a_brake_is_generated_for_systems_laid_out_unlike_the_car():
+    for name in ("skid", "puck"):
+        law = _law(name)
+        assert isinstance(law, BrakeLaw) and law.settles
+        vel = law.velocity
+        assert np.all(law.K[:, ~vel] == 0) and np.all(law.u_e == 0)
+        # the linear velocity loop contracts in the law's coordinates
+        a_cl = law.A[np.ix_(vel, vel)] - law.B[vel] @ law.K[:, vel]
+        assert np.all(np.linalg.eigvals(a_cl).real < 0)
+    # the skid's steering does not act on its speed: it stays at rest (the heading frozen)
+    assert np.all(_law("skid").K[1] == 0)
+
+
+def _monte_carlo(law, lo, hi, n=2000, t_end=10.0, sub=2, seed=0):
+    """Escapes from the stopping regions of the box ``[lo, hi]``: ``n`` states of the box
+    (its corners first), each under its own unknown function g(x) inside the band, the
+    law held over every ``sample_dt`` (RK4, ``sub`` steps a sample), checked at every
+    sample. Returns ``(escapes, largest final speed)``."""
+    system = law.system
+    cert = ReturnCertifier(system, law, (), Box(np.full(system.n, -np.inf),
+                                                 np.full(system.n, np.inf)))
+    (why, rlo, rhi), = settle(law, BAND, lo[None], hi[None],
+                              sampling_gain=cert._sampling_gain)
+    assert not why, why
+    rng = np.random.default_rng(seed)
+    k = np.arange(2 ** system.n)[:, None] >> np.arange(system.n) & 1
+    x = lo + rng.random((n, system.n)) * (hi - lo)
+    x[:len(k)] = np.where(k == 1, hi, lo)
+    freq, phase = 3.0 * rng.random(n), 6.3 * rng.random(n)
+    gi = list(system.gp_inputs)
+
+    def g(x):  # inside [0, 0.5] = BAND
+        return (0.25 + 0.25 * np.sin(freq * x[:, gi[0]] + phase))[:, None]
+
+    def f(x, u):
+        out = system.field(list(x.T), list(u.T), list(g(x).T), NUMPY_OPS)
+        return np.stack(np.broadcast_arrays(*out), axis=-1)
+
+    dt = law.sample_dt / sub
+    escapes = 0
+    for _ in range(int(round(t_end / law.sample_dt))):
+        u = np.stack(np.broadcast_arrays(*law.law(list(x.T), NUMPY_OPS)), axis=-1)
+        for _ in range(sub):
+            k1 = f(x, u)
+            k2 = f(x + 0.5 * dt * k1, u)
+            k3 = f(x + 0.5 * dt * k2, u)
+            k4 = f(x + dt * k3, u)
+            x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        inside = np.all((x[:, None] >= rlo[None] - 1e-12) & (x[:, None] <= rhi[None] + 1e-12),
+                        axis=2).any(axis=1)
+        escapes += int(np.sum(~inside))
+    return escapes, float(np.max(np.abs(x[:, law.velocity])))
+
+
+@pytest.mark.parametrize("name, lo, hi", [
+    ("skid", [1.0, -0.2, 0.0, 0.0], [1.5, 0.2, 0.2, 0.2]),
+    ("puck", [0.0, 0.0, 0.8, -0.6], [0.2, 0.2, 1.2, -0.2]),
+])
+def test_the_stopping_regions_hold_every_trajectory_of_a_monte_carlo(name, lo, hi):
+    escapes, speed = _monte_carlo(_law(name), np.array(lo), np.array(hi))
+    assert escapes == 0
+    assert speed < 0.05  # the oracle ran until the brake had all but stopped
+
+
+def test_systems_that_cannot_stop_are_refused_in_one_line():
+    force = declare("pushed", states={"p": "m", "v": "m/s"}, inputs={"a": "m/s^2"},
+                    unknowns={"F": ("m/s^2", ("p",))}, input_box=([-2.0], [2.0]),
+                    f=lambda x, u, w: [x[1], u[0] - 0.8 * x[1] + w[0]])
+    swing = declare("swing", states={"th": "rad", "om": "rad/s"}, inputs={"tau": "1/s^2"},
+                    unknowns={"d": ("1/s^2", ("th",))}, input_box=([-20.0], [20.0]),
+                    f=lambda x, u, w: [x[1], u[0] - 9.81 * ca.sin(x[0]) - (1 + w[0]) * x[1]])
+    crawl = declare("crawl", states={"x": "m"}, inputs={"u": "m/s"},
+                    unknowns={"g": ("1", ("x",))}, input_box=([-1.0], [1.0]),
+                    f=lambda x, u, w: [(1 - w[0]) * u[0]])
+    cases = [(force, "the unknown ['F'] acts at rest: v' = "),
+             (swing, "no constant input holds the swing at rest everywhere: om' = "),
+             (crawl, "no state of 'crawl' is velocity-like")]
+    for system, msg in cases:
+        safe = Box(np.full(system.n, -2.0), np.full(system.n, 2.0))
+        with pytest.raises(AutoLawError, match="controller = 'auto-brake'") as exc:
+            brake_law(system, _scenario(system, safe), _gp(system, 0.0))
+        assert msg in str(exc.value) and "\n" not in str(exc.value)
+    rest = [True, False, False, False]
+    assert rest_refusal(systems.skid, [0.0, 0.0], rest) is None
+    # the symbolic rest check: a push held at rest moves the cart, for some g
+    assert rest_refusal(systems.skid, [0.5, 0.0], rest).startswith("the unknown ['g'] acts")
+
+
+def test_a_stopping_region_that_reaches_an_unsafe_box_or_a_model_error_is_refused():
+    law = _law("skid")
+    wall = Box([-np.inf, -np.inf, 1.0, -np.inf], [np.inf, np.inf, 2.0, np.inf])
+    safe = SAFE["skid"]
+    lo, hi = np.array([[1.5, -0.05, 0.0, -0.05]]), np.array([[1.6, 0.05, 0.1, 0.05]])
+    hit = ReturnCertifier(law.system, law, (wall,), safe).certify(BAND, lo, hi)[0]
+    assert not hit and "meets an unsafe box" in hit.reason
+    far = ReturnCertifier(law.system, law, (), safe).certify(BAND, lo, hi)[0]
+    assert far and far.final.hi[2] > 1.0  # the stop reaches past the wall's near face
+    out = ReturnCertifier(law.system, law, (), safe, residual=np.full(4, 0.01)).certify(
+        BAND, lo, hi)[0]
+    assert not out and "model-error bound" in out.reason
+    # the brake cannot stop where the band lets the unknown take all of its push
+    gone = ReturnCertifier(law.system, law, (), safe).certify(
+        IntervalBound(np.array([0.0]), np.array([1.5])), lo, hi)[0]
+    assert not gone and "cannot be shown to stop" in gone.reason
+
+
+def test_a_run_with_a_generated_brake_reaches_its_goal_safely_with_both_loggers(tmp_path):
+    scn = load_scenario(BRAKE / "skid.toml")
+    rrd, mcap = tmp_path / "skid.rrd", tmp_path / "skid.mcap"
+    s, records, _ = run_logged(scn, rrd, mcap, scn.max_steps, (), "skid_brake")
+    assert s["reached_goal"], s
+    assert s["unsafe_entries"] == 0 and s["band_violations"] == 0
+    assert s["containment"]["violations"] == 0 and s["containment"]["checked"] == s["steps"]
+    assert s["uncertified_fallback_steps"] == 0, s["uncertified_fallback_reasons"]
+    rc, out = rrd_verify(rrd)
+    assert rc == 0, out
+    assert len(read_run(mcap).steps) == len(records)
+
+
+def test_the_generated_brake_stops_the_cart_when_explore_plans_are_refused(tmp_path):
+    """Three steps of plans, then every solve refused: the run falls back on the last
+    certified plan and then the brake, whose stopping region holds the cart (containment
+    checked on every step), logged to both files."""
+    scn = load_scenario(BRAKE / "skid.toml")
+    real_solve = Planner.solve
+    calls = []
+
+    def refuse_later(self, *a, **kw):
+        res = real_solve(self, *a, **kw)
+        calls.append(1)
+        if len(calls) <= 6:  # an explore and a goal solve a step
+            return res
+        return dataclasses.replace(res, feasible=False, status="infeasible",
+                                   violation=max(res.violation, 1.0))
+
+    rrd, mcap = tmp_path / "stop.rrd", tmp_path / "stop.mcap"
+    s, records, actions = run_logged(scn, rrd, mcap, 12, [(Planner, "solve", refuse_later)],
+                                     "skid_brake_stop")
+    assert s["fallback_steps"] >= 8 and s["uncertified_fallback_steps"] == 0
+    assert s["unsafe_entries"] == 0 and s["safe"] is True
+    assert all(r.containment_checked for r in records)
+    assert s["containment"]["violations"] == 0
+    assert any(isinstance(a, BrakeLaw) for a in actions)  # the brake itself ran
+    assert abs(records[-1].x_next[0]) < 0.05  # and stopped the cart
+    rc, out = rrd_verify(rrd)
+    assert rc == 0, out
+    back = read_run(mcap)
+    assert not back.truncated and len(back.steps) == len(records)
