@@ -203,3 +203,22 @@ def test_the_generated_brake_stops_the_cart_when_explore_plans_are_refused(tmp_p
     assert rc == 0, out
     back = read_run(mcap)
     assert not back.truncated and len(back.steps) == len(records)
+
+
+def test_a_run_of_a_system_that_cannot_stop_is_refused_before_it_starts(tmp_path):
+    """The double integrator's unknown force acts at rest: ``safemm run`` with
+    ``controller = "auto-brake"`` exits 2 with one line naming it, and writes no step."""
+    import subprocess
+
+    auto = Path(__file__).parent / "scenarios" / "auto"
+    text = (auto / "drag_di.toml").read_text().replace('controller = "auto"',
+                                                        'controller = "auto-brake"')
+    scn = tmp_path / "drag_di_brake.toml"
+    scn.write_text(text.replace('"systems.py:', f'"{auto}/systems.py:'))
+    out = subprocess.run([sys.executable, "-m", "safemm.cli", "run", "--scenario", str(scn),
+                          "--no-rrd", "--no-mcap", "--no-progress"], capture_output=True,
+                         text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 2, out.stdout + out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, out.stderr
+    assert "controller = 'auto-brake'" in lines[0] and "the unknown ['F'] acts at rest" in lines[0]
