@@ -31,6 +31,7 @@ __all__ = ["default_blueprint", "world_eye", "VIEW_NAMES"]
 
 VIEW_NAMES = {
     "world": "3-D MuJoCo world",
+    "world_ode": "3-D world (ODE plant)",
     "timing": "planning time (ms)",
     "cost": "cost",
     "gp_size": "GP size",
@@ -172,7 +173,7 @@ def default_blueprint(info: RunInfo, gp: GPSnapshot | None = None) -> rrb.Bluepr
     scene = rrb.Tabs(*[_plane_view(info, p) for p in planes], name="planes")
     eye = world_eye(info)
     if info.mjcf_path or info.plant == "ode":  # an ODE plant: safemm.logging.rerun_world.PlaneWorld
-        world = rrb.Spatial3DView(origin="world", contents=["+ /world/**", "- /world/hidden/**"], name=VIEW_NAMES["world"],
+        world = rrb.Spatial3DView(origin="world", contents=["+ /world/**", "- /world/hidden/**"], name=VIEW_NAMES["world" if info.mjcf_path else "world_ode"],
                                   background=(255, 255, 255), eye_controls=eye, line_grid=rrb.LineGrid3D(visible=False))
         left = rrb.Vertical(scene, world, row_shares=[1, 1])
     else:
