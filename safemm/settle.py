@@ -121,6 +121,71 @@ def _rates(law, xlo, xhi, wlo, whi, sampling_gain, first):
     return np.where(ok, lam, -np.inf), drift
 
 
+class _Shells:
+    """The shells of every box (module docstring): their scales ``levels`` ``(N, L)``
+    (``rho_0 ... rho_K``), the scale each shell's Jacobian is taken to (``rho_{k-1}``,
+    ``rho_0`` for shell 0), their widths in scale (the tail's: ``rho_K``)."""
+
+    def __init__(self, law, lo, hi) -> None:
+        vel = np.asarray(law.velocity, bool)
+        self.iv, self.ip = np.flatnonzero(vel), np.flatnonzero(~vel)
+        t = np.asarray(law.coords, float)
+        s = np.asarray(law.shape, float)
+        self.sv = np.abs(np.linalg.inv(t)) @ s  # |v| per unit of scale
+        zc = (0.5 * (lo + hi))[:, self.iv] @ t.T
+        zr = (0.5 * (hi - lo))[:, self.iv] @ np.abs(t).T
+        rho0 = np.maximum(np.max((np.abs(zc) + zr) / s, axis=1), TINY)
+        self.levels = rho0[:, None] * Q ** np.arange(SHELLS + 1)
+        n_lev = self.levels.shape[1]
+        self.region = self.levels[:, np.r_[0, 0:n_lev - 1]]
+        self.first = np.zeros(self.levels.shape, bool)
+        self.first[:, 0] = True
+        self.widths = np.concatenate([self.levels[:, :-1] - self.levels[:, 1:],
+                                      self.levels[:, -1:]], axis=1)
+
+    def drift(self, law, bound, lo, hi, d, i, sampling_gain):
+        """One round of the drift's fixed point for the boxes ``i`` with the positions'
+        regions widened by ``d`` ``(len(i), n_p)``: the rates ``lambda`` ``(len(i), L)``
+        and the drift summed through each shell ``(len(i), L, n_p)``."""
+        n = lo.shape[1]
+        n_lev = self.levels.shape[1]
+        xlo = np.empty((len(i), n_lev, n))
+        xhi = np.empty_like(xlo)
+        xlo[:, :, self.ip] = (lo[i][:, self.ip] - d)[:, None]
+        xhi[:, :, self.ip] = (hi[i][:, self.ip] + d)[:, None]
+        half = self.region[i][..., None] * self.sv
+        xlo[:, :, self.iv], xhi[:, :, self.iv] = -half, half
+        flo, fhi = xlo.reshape(-1, n), xhi.reshape(-1, n)
+        gi = list(law.system.gp_inputs)
+        wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(flo[:, gi], fhi[:, gi]))
+        lam, drift = _rates(law, flo, fhi, wlo, whi, sampling_gain, self.first[i].reshape(-1))
+        lam = lam.reshape(len(i), n_lev)
+        drift = drift.reshape(len(i), n_lev, len(self.ip))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            per = self.widths[i] / np.where(lam > 0, lam, np.nan)
+        return lam, np.cumsum(drift * per[..., None], axis=1)
+
+    def regions(self, lo, hi, j, d_cum):
+        """The boxes holding every future state of box ``j`` ``(L, n)``: shell ``k``'s
+        positions widened by the drift through it, its velocities within ``rho_k``."""
+        rlo = np.empty((self.levels.shape[1], lo.shape[1]))
+        rhi = np.empty_like(rlo)
+        rlo[:, self.ip] = lo[j, self.ip] - d_cum
+        rhi[:, self.ip] = hi[j, self.ip] + d_cum
+        rlo[:, self.iv] = -self.levels[j][:, None] * self.sv
+        rhi[:, self.iv] = self.levels[j][:, None] * self.sv
+        return rlo, rhi
+
+
+def _sets_reason(rlo, rhi, safe, unsafe) -> str:
+    """Why the regions ``[rlo, rhi]`` are not a return set (``""`` when they are)."""
+    if not (np.all(rlo >= safe.lo) and np.all(rhi <= safe.hi)):
+        return "the brake's stopping region leaves the safe box"
+    if np.any(intersects_any(rlo, rhi, tuple(unsafe))):
+        return "the brake's stopping region meets an unsafe box"
+    return ""
+
+
 def settle(law, bound, lo, hi, *, unsafe=(), safe=None, sampling_gain, residual=None):
     """Stopping regions of the brake ``law`` from the boxes ``[lo, hi]`` (``(N, n)``)
     under ``bound`` (module docstring).
@@ -136,81 +201,40 @@ def settle(law, bound, lo, hi, *, unsafe=(), safe=None, sampling_gain, residual=
         corners ``(L, n)`` that hold every future state (None when not certified).
     """
     lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
-    n_box, n = lo.shape
+    n_box = len(lo)
     if residual is not None and np.any(np.asarray(residual, float) > 0):
         why = ("a brake cannot be shown to stop under a model-error bound (planner.residual "
                "acts at rest); use controller = 'auto'")
         return [(why, None, None)] * n_box
-    vel = np.asarray(law.velocity, bool)
-    iv, ip = np.flatnonzero(vel), np.flatnonzero(~vel)
-    gi = list(law.system.gp_inputs)
-    t = np.asarray(law.coords, float)
-    s = np.asarray(law.shape, float)
-    sv = np.abs(np.linalg.inv(t)) @ s
-    zc = (0.5 * (lo + hi))[:, iv] @ t.T
-    zr = (0.5 * (hi - lo))[:, iv] @ np.abs(t).T
-    rho0 = np.maximum(np.max((np.abs(zc) + zr) / s, axis=1), TINY)
-    levels = rho0[:, None] * Q ** np.arange(SHELLS + 1)  # (N, L): rho_0 ... rho_K
-    n_lev = levels.shape[1]
-    region_lev = levels[:, np.r_[0, 0:n_lev - 1]]  # shell k's Jacobian: scales to rho_{k-1}
-    first = np.zeros((n_box, n_lev), bool)
-    first[:, 0] = True
-    widths = np.concatenate([levels[:, :-1] - levels[:, 1:], levels[:, -1:]], axis=1)
-    d = np.zeros((n_box, len(ip)))
+    sh = _Shells(law, lo, hi)
+    d = np.zeros((n_box, len(sh.ip)))
+    d_cum = np.zeros(sh.levels.shape + (len(sh.ip),))
     reason = [""] * n_box
     open_ = np.ones(n_box, bool)
-    d_cum = np.zeros((n_box, n_lev, len(ip)))
     for _ in range(ROUNDS):
         i = np.flatnonzero(open_)
         if not len(i):
             break
-        xlo = np.empty((len(i), n_lev, n))
-        xhi = np.empty_like(xlo)
-        xlo[:, :, ip] = (lo[i][:, ip] - d[i])[:, None]
-        xhi[:, :, ip] = (hi[i][:, ip] + d[i])[:, None]
-        half = region_lev[i][..., None] * sv
-        xlo[:, :, iv], xhi[:, :, iv] = -half, half
-        flo, fhi = xlo.reshape(-1, n), xhi.reshape(-1, n)
-        wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(flo[:, gi], fhi[:, gi]))
-        lam, drift = _rates(law, flo, fhi, wlo, whi, sampling_gain, first[i].reshape(-1))
-        lam = lam.reshape(len(i), n_lev)
-        drift = drift.reshape(len(i), n_lev, len(ip))
+        lam, cum = sh.drift(law, bound, lo, hi, d[i], i, sampling_gain)
         stops = np.all(lam > 0, axis=1)
         for j in np.flatnonzero(~stops):
             k = int(np.argmax(~(lam[j] > 0)))
             reason[i[j]] = (
                 f"the brake cannot be shown to stop: its closed loop does not contract at "
-                f"velocity-like states up to {np.round(region_lev[i[j], k] * sv, 4).tolist()} "
+                f"velocity-like states up to {np.round(sh.region[i[j], k] * sh.sv, 4).tolist()} "
                 "(the GP band, the sampling or the soft clip at those speeds)")
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cum = np.cumsum(drift * (widths[i] / np.where(lam > 0, lam, np.nan))[..., None],
-                            axis=1)
-        total = cum[:, -1]
-        fits = stops & np.all(total <= d[i] * (1.0 + 1e-12), axis=1)
+        fits = stops & np.all(cum[:, -1] <= d[i] * (1.0 + 1e-12), axis=1)
         d_cum[i[fits]] = cum[fits]
         open_[i[~stops | fits]] = False
-        grow = stops & ~fits
-        d[i[grow]] = np.maximum(d[i[grow]], GROW * total[grow] + TINY * (1.0 + np.abs(lo[i[grow]][:, ip])))
+        grow = i[stops & ~fits]
+        d[grow] = np.maximum(d[grow], GROW * cum[stops & ~fits][:, -1]
+                             + TINY * (1.0 + np.abs(lo[grow][:, sh.ip])))
     for j in np.flatnonzero(open_):
         reason[j] = "the brake's stopping region did not settle (its drift kept growing)"
     out = []
     for j in range(n_box):
-        if reason[j]:
-            out.append((reason[j], None, None))
-            continue
-        rlo = np.empty((n_lev, n))
-        rhi = np.empty_like(rlo)
-        rlo[:, ip] = lo[j, ip] - d_cum[j]
-        rhi[:, ip] = hi[j, ip] + d_cum[j]
-        rlo[:, iv] = -levels[j][:, None] * sv
-        rhi[:, iv] = levels[j][:, None] * sv
-        if safe is not None:
-            if not (np.all(rlo >= safe.lo) and np.all(rhi <= safe.hi)):
-                out.append(("the brake's stopping region leaves the safe box", None, None))
-                continue
-            hit = intersects_any(rlo, rhi, tuple(unsafe))
-            if np.any(hit):
-                out.append(("the brake's stopping region meets an unsafe box", None, None))
-                continue
-        out.append(("", rlo, rhi))
+        if not reason[j]:
+            rlo, rhi = sh.regions(lo, hi, j, d_cum[j])
+            reason[j] = "" if safe is None else _sets_reason(rlo, rhi, safe, unsafe)
+        out.append((reason[j], None, None) if reason[j] else ("", rlo, rhi))
     return out
