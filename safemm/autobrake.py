@@ -8,8 +8,10 @@ that *can stop*:
 
 1. **Rest input** ``u_r``: the input in ``U`` that holds the system at rest at one point
    (bounded least squares at the safe box's centre, the GP mean fed forward), then
-   checked *symbolically*: ``f(p, 0, u_r, w)`` must simplify to 0 (casadi) for every
-   position ``p`` and every value ``w`` of the unknown functions. A system whose unknown
+   checked: ``f(p, 0, u_r, w)`` must simplify to 0 (casadi) for every position ``p`` and
+   every value ``w`` of the unknown functions, or, where it does not simplify (a
+   saturation), be 0 at random samples and then be proved 0 over each stopping region by
+   the certificate (:func:`rest_refusal`). A system whose unknown
    acts at rest (a force field, a draught: ``v' = u + F(p)``) cannot be held at rest by
    any brake for every ``F`` in the GP band, and is refused in one line naming the state
    and the expression (use ``"auto"`` there).
@@ -54,7 +56,7 @@ from safemm.autolaw import (
 )
 from safemm.certify import real_eigenbasis
 
-__all__ = ["BrakeLaw", "brake_law", "rest_refusal"]
+__all__ = ["BrakeLaw", "brake_law", "rest_refusal", "rest_is_symbolic"]
 
 NAME = "auto-brake"
 """The ``[safety] controller`` value of this module."""
@@ -76,6 +78,9 @@ class BrakeLaw(AutoLaw):
     ``(n_v, n_v)`` (1 per state unit)."""
     shape: np.ndarray | None = None
     """``s``: the contracting box ``|z_s| <= sigma s``'s shape, ``(n_v,)`` positive."""
+    rest_symbolic: bool = True
+    """Whether rest is proved symbolically for every ``p`` and ``w``; else the certificate
+    proves it over each stopping region (:func:`rest_refusal`)."""
 
     settles = True
     """Certified by its stopping regions (:mod:`safemm.settle`), not an invariant box."""
@@ -86,31 +91,62 @@ class BrakeLaw(AutoLaw):
         return np.asarray(self.u_e, float)
 
 
-def rest_refusal(system, u_r, velocity) -> str | None:
-    """None when ``f(p, 0, u_r, w)`` simplifies to 0 for every position ``p`` and every
-    ``w`` (casadi, symbolically), else the first component that does not, in one line.
-    The check is structural: a field that is 0 at rest only after an identity casadi does
-    not apply (``sin(p)^2 + cos(p)^2 - 1``) is refused, which is conservative."""
+REST_SAMPLES = 256
+"""Random ``(p, w)`` at which a field that is not 0 at rest symbolically is evaluated."""
+REST_W = 10.0
+"""Range ``[-REST_W, REST_W]`` of each unknown's samples."""
+
+
+def rest_refusal(system, u_r, velocity, safe=None) -> str | None:
+    """None when rest under ``u_r`` holds for every position ``p`` and every ``w``, or may
+    hold; else the first component that does not, in one line.
+
+    ``f(p, 0, u_r, w)`` is simplified by casadi; a component that is structurally 0 holds
+    everywhere. One that is not (a saturation ``fmin(fmax(a, -a_max), a_max)`` at
+    ``a = 0``) is evaluated at :data:`REST_SAMPLES` random points (positions in ``safe``
+    where it is bounded, else in +-10; unknowns in +-:data:`REST_W`): any value not 0
+    refuses, naming the expression; all 0 leaves it to the certificate, which proves rest
+    over each stopping region by interval arithmetic (:mod:`safemm.settle`). Use
+    :func:`rest_is_symbolic` to tell the two apart."""
+    return _rest(system, u_r, velocity, safe)[0]
+
+
+def rest_is_symbolic(system, u_r, velocity) -> bool:
+    """Whether ``f(p, 0, u_r, w)`` simplifies to 0 in every component (casadi)."""
+    return _rest(system, u_r, velocity, None)[1]
+
+
+def _rest(system, u_r, velocity, safe):
     xs = ca.SX.sym("x", system.n)
     ws = ca.SX.sym("w", system.p)
     vel = np.asarray(velocity, bool)
     x_rest = ca.vertcat(*[ca.SX(0) if vel[i] else xs[i] for i in range(system.n)])
     f = system.function(x_rest, ca.DM(np.asarray(u_r, float)), ws)
-    for i in range(system.n):
-        e = ca.simplify(f[i])
-        if e.is_zero():
+    left = [i for i in range(system.n) if not ca.simplify(f[i]).is_zero()]
+    if not left:
+        return None, True
+    rng = np.random.default_rng(0)
+    lo = np.full(system.n, -10.0) if safe is None else np.where(np.isfinite(safe.lo), safe.lo, -10.0)
+    hi = np.full(system.n, 10.0) if safe is None else np.where(np.isfinite(safe.hi), safe.hi, 10.0)
+    fn = ca.Function("rest", [xs, ws], [f])
+    px = lo[:, None] + rng.random((system.n, REST_SAMPLES)) * (hi - lo)[:, None]
+    pw = REST_W * (2.0 * rng.random((system.p, REST_SAMPLES)) - 1.0)
+    vals = np.array(fn.map(REST_SAMPLES)(px, pw), float)
+    for i in left:
+        if np.all(vals[i] == 0.0):
             continue
+        e = ca.simplify(f[i])
         name = system.state_names[i]
         if ca.depends_on(e, ws):
             return (f"the unknown {list(system.disturbance_names)} acts at rest: {name}' = {e} "
                     f"at zero velocity, so no brake holds the {system.name} at rest for every "
-                    "value in the GP band; use controller = 'auto' (a station-keeping law)")
+                    "value in the GP band; use controller = 'auto' (a station-keeping law)"), False
         return (f"no constant input holds the {system.name} at rest everywhere: {name}' = {e} "
-                "at zero velocity; use controller = 'auto' (a station-keeping law)")
-    return None
+                "at zero velocity; use controller = 'auto' (a station-keeping law)"), False
+    return None, False
 
 
-def _rest_input(system, x_r, w_ff, box, scale, vel) -> np.ndarray:
+def _rest_input(system, x_r, w_ff, box, scale, vel, safe) -> np.ndarray:
     """``u_r`` (module docstring, step 1)."""
     c = 0.5 * (box.lo + box.hi)
     half = 0.5 * (box.hi - box.lo)
@@ -120,7 +156,7 @@ def _rest_input(system, x_r, w_ff, box, scale, vel) -> np.ndarray:
     for dec in ROUNDINGS:
         u = np.where(np.abs(sol.x) <= 1e-9 * half, 0.0, sol.x) if dec is None else np.round(
             sol.x, dec)
-        why = rest_refusal(system, u, vel)
+        why = rest_refusal(system, u, vel, safe)
         if why is None:
             break
     if why is not None:
@@ -187,7 +223,7 @@ def brake_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0
     gi = list(system.gp_inputs)
     w_ff = np.asarray(gp.predict(x_r[gi][None])[0], float).reshape(system.p)
     box = scenario.input_box
-    u_r = _rest_input(system, x_r, w_ff, box, scale, vel)
+    u_r = _rest_input(system, x_r, w_ff, box, scale, vel, scenario.safe)
     a, b, bw = _jacobians(system, x_r, u_r, w_ff)
     iv = np.flatnonzero(vel)
     a_vv, b_v = a[np.ix_(iv, iv)], b[iv]
@@ -197,4 +233,5 @@ def brake_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0
     gain[:, iv] = k_v
     t_v, s = _contraction(a_vv - b_v @ k_v, scale[iv])
     return BrakeLaw(system, x_r, u_r, w_ff, gain, a, b, bw, box, float(sample_dt),
-                    tuple(float(v) for v in scale), velocity=vel, coords=t_v, shape=s)
+                    tuple(float(v) for v in scale), velocity=vel, coords=t_v, shape=s,
+                    rest_symbolic=rest_is_symbolic(system, u_r, vel))

@@ -7,7 +7,9 @@ and a held-input tube under a smooth ``f`` never closes (the speed decays, the p
 creep for ever). The certificate bounds the creep instead.
 
 Rest is checked at design (:func:`safemm.autobrake.rest_refusal`): ``G(p, 0, w) = 0`` for
-every ``p`` and every ``w``. So along the segment from ``(p, 0)`` to ``(p, v)``
+every ``p`` and every ``w``, symbolically, or, for a field casadi does not simplify to 0
+there (a saturation), in interval arithmetic over each region below. So along the
+segment from ``(p, 0)`` to ``(p, v)``
 
     G(p, v, w) = [int_0^1 dG/dv (p, theta v, w) dtheta] v                    (mean value)
 
@@ -26,7 +28,12 @@ enclosed over the region ``R_k = P(D) x {|z_s| <= rho_{k-1} s}``:
 - the positions move at ``|p'| <= N_k sigma``, ``N_k = |J_pv| |T_v^-1| s`` plus the
   sampling error's share, so the shell adds at most ``N_k (rho_k - rho_{k+1}) /
   lambda_k`` to them (``int sigma dt <= -int d sigma / lambda_k``); below the last shell
-  the tail adds ``N_K rho_K / lambda_K``.
+  the tail adds ``N_K rho_K / lambda_K``;
+- a braking that saturates slows at a rate rather than in proportion (the Jacobian's
+  slope of a saturated input is 0), so each shell also tries the field's own range on the
+  faces of its box: ``z_s,c' <= -mu_k s_c`` there (with the sampling error) gives
+  ``d sigma / dt <= -mu_k`` and ``int sigma dt <= rho_k (rho_k - rho_{k+1}) / mu_k``;
+  the shell takes the smaller bound.
 
 The drifts summed, ``D``, must be at most the drift the regions ``P(D) = [p_lo - D, p_hi +
 D]`` assumed (a fixed point, found by growing ``D``). Every future state then lies in one
@@ -117,8 +124,54 @@ def _rates(law, xlo, xhi, wlo, whi, sampling_gain, first):
         lam = -np.max(rate, axis=1)
         lam = lam - PAD * (1.0 + np.max(np.abs(m_up), axis=(1, 2)))
         drift = jabs[:, ip][:, :, iv] @ sv + err[:, ip]
+        err_z = err[:, iv] @ ta.T
     ok &= np.isfinite(lam) & np.all(np.isfinite(drift), axis=1)
-    return np.where(ok, lam, -np.inf), drift
+    return np.where(ok, lam, -np.inf), drift, np.where(ok[:, None], err_z, np.inf)
+
+
+def _face_rates(law, plo, phi, rho_in, rho_out, err_z, wbound):
+    """The scale's rate of fall ``mu`` on shells ``rho_in <= sigma <= rho_out`` (``(M,)``
+    each, positions in ``[plo, phi]`` ``(M, n_p)``): on the face ``z_s,c = +-sigma s_c``
+    the field's own range (interval arithmetic over the face's box) plus the sampling
+    error ``err_z rho_out`` (``(M, n_v)``, per unit of scale) gives ``d sigma / dt <=
+    -mu``: a braking that saturates falls at a rate, not in proportion. ``-inf`` where
+    no face falls. ``wbound(xlo, xhi)``: the band over boxes."""
+    vel = np.asarray(law.velocity, bool)
+    iv, ip = np.flatnonzero(vel), np.flatnonzero(~vel)
+    n, nv = len(vel), len(iv)
+    t = np.asarray(law.coords, float)
+    ti = np.linalg.inv(t)
+    s = np.asarray(law.shape, float)
+    m = len(plo)
+    # the 2 n_v faces of every shell: z_c in +-[rho_in, rho_out] s_c, |z_j| <= rho_out s_j
+    zlo = np.repeat((-rho_out[:, None] * s)[:, None], 2 * nv, axis=1)
+    zhi = -zlo
+    for c in range(nv):
+        zlo[:, c, c], zhi[:, c, c] = rho_in * s[c], rho_out * s[c]
+        zlo[:, nv + c, c], zhi[:, nv + c, c] = -rho_out * s[c], -rho_in * s[c]
+    zc, zr = 0.5 * (zlo + zhi), 0.5 * (zhi - zlo)
+    xlo = np.empty((m, 2 * nv, n))
+    xhi = np.empty_like(xlo)
+    xlo[:, :, ip], xhi[:, :, ip] = plo[:, None], phi[:, None]
+    vc, vr = zc @ ti.T, zr @ np.abs(ti).T
+    xlo[:, :, iv], xhi[:, :, iv] = vc - vr, vc + vr
+    flo, fhi = xlo.reshape(-1, n), xhi.reshape(-1, n)
+    wlo, whi = wbound(flo, fhi)
+    var = variables(np.concatenate([flo, wlo], 1), np.concatenate([fhi, whi], 1))
+    with np.errstate(all="ignore"):
+        out = law.closed_loop(var[:n], var[n:], DUAL_OPS)
+        glo = np.stack([np.asarray(out[k].lo, float) for k in iv], axis=1)
+        ghi = np.stack([np.asarray(out[k].hi, float) for k in iv], axis=1)
+        tp, tn = np.maximum(t, 0.0), np.minimum(t, 0.0)
+        tg_lo = (glo @ tp.T + ghi @ tn.T).reshape(m, 2 * nv, nv)
+        tg_hi = (ghi @ tp.T + glo @ tn.T).reshape(m, 2 * nv, nv)
+        idx = np.arange(nv)
+        e = err_z * rho_out[:, None]
+        up = (-tg_hi[:, idx, idx] - e) / s  # d z_c / dt <= -mu s_c on the upper faces
+        down = (tg_lo[:, nv + idx, idx] - e) / s
+        mu = np.min(np.concatenate([up, down], axis=1), axis=1)
+        mu = mu - PAD * (1.0 + np.max(np.abs(np.concatenate([tg_lo, tg_hi], 1)), axis=(1, 2)))
+    return np.where(np.isfinite(mu), mu, -np.inf)
 
 
 class _Shells:
@@ -142,11 +195,13 @@ class _Shells:
         self.first[:, 0] = True
         self.widths = np.concatenate([self.levels[:, :-1] - self.levels[:, 1:],
                                       self.levels[:, -1:]], axis=1)
+        self.not_at_rest = np.zeros(len(lo), bool)
 
     def drift(self, law, bound, lo, hi, d, i, sampling_gain):
         """One round of the drift's fixed point for the boxes ``i`` with the positions'
-        regions widened by ``d`` ``(len(i), n_p)``: the rates ``lambda`` ``(len(i), L)``
-        and the drift summed through each shell ``(len(i), L, n_p)``."""
+        regions widened by ``d`` ``(len(i), n_p)``: the bound of ``int sigma dt`` over
+        each shell ``(len(i), L)`` (``inf`` where the scale is not shown to fall) and the
+        drift summed through each shell ``(len(i), L, n_p)``."""
         n = lo.shape[1]
         n_lev = self.levels.shape[1]
         xlo = np.empty((len(i), n_lev, n))
@@ -158,12 +213,36 @@ class _Shells:
         flo, fhi = xlo.reshape(-1, n), xhi.reshape(-1, n)
         gi = list(law.system.gp_inputs)
         wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(flo[:, gi], fhi[:, gi]))
-        lam, drift = _rates(law, flo, fhi, wlo, whi, sampling_gain, self.first[i].reshape(-1))
+        lam, drift, err_z = _rates(law, flo, fhi, wlo, whi, sampling_gain,
+                                   self.first[i].reshape(-1))
         lam = lam.reshape(len(i), n_lev)
+        # shells 0 .. K-1 may also fall at a rate (a saturated brake); the tail may not
+        err_z = err_z.reshape(len(i), n_lev, -1)[:, :-1]
+        rows = len(i) * (n_lev - 1)
+        mu = _face_rates(
+            law, np.repeat(lo[i][:, self.ip] - d, n_lev - 1, axis=0),
+            np.repeat(hi[i][:, self.ip] + d, n_lev - 1, axis=0),
+            self.levels[i][:, 1:].reshape(rows), self.levels[i][:, :-1].reshape(rows),
+            err_z.reshape(rows, -1), lambda a, b: tuple(np.asarray(v, float) for v in
+                                                        bound.box_bounds(a[:, gi], b[:, gi])))
+        mu = np.concatenate([mu.reshape(len(i), n_lev - 1), np.full((len(i), 1), -np.inf)], 1)
+        if not getattr(law, "rest_symbolic", True):
+            # rest proved over the region: G(p, 0, w) = 0 in interval arithmetic for every
+            # position reached and every w of the band over the widest shell
+            rlo, rhi = xlo[:, 0].copy(), xhi[:, 0].copy()
+            rlo[:, self.iv] = rhi[:, self.iv] = 0.0
+            p = wlo.shape[1]
+            at_rest = _rest_proved(law, rlo, rhi, wlo.reshape(len(i), n_lev, p)[:, 0],
+                                   whi.reshape(len(i), n_lev, p)[:, 0])
+            self.not_at_rest[i[~at_rest]] = True
         drift = drift.reshape(len(i), n_lev, len(self.ip))
         with np.errstate(divide="ignore", invalid="ignore"):
-            per = self.widths[i] / np.where(lam > 0, lam, np.nan)
-        return lam, np.cumsum(drift * per[..., None], axis=1)
+            # int sigma dt over a shell: width / lambda, or rho_k width / mu
+            per = np.minimum(np.where(lam > 0, self.widths[i] / lam, np.inf),
+                             np.where(mu > 0, self.levels[i] * self.widths[i] / mu, np.inf))
+            per[self.not_at_rest[i]] = np.inf
+            cum = np.cumsum(drift * per[..., None], axis=1)  # inf or nan: a box refused
+        return per, cum
 
     def regions(self, lo, hi, j, d_cum):
         """The boxes holding every future state of box ``j`` ``(L, n)``: shell ``k``'s
@@ -175,6 +254,19 @@ class _Shells:
         rlo[:, self.iv] = -self.levels[j][:, None] * self.sv
         rhi[:, self.iv] = self.levels[j][:, None] * self.sv
         return rlo, rhi
+
+
+def _rest_proved(law, xlo, xhi, wlo, whi) -> np.ndarray:
+    """Per box, whether the closed loop is exactly 0 over ``[xlo, xhi]`` (velocities 0)
+    and ``[wlo, whi]`` in interval arithmetic (sound: the enclosure holds the range)."""
+    n = xlo.shape[1]
+    var = variables(np.concatenate([xlo, wlo], 1), np.concatenate([xhi, whi], 1))
+    with np.errstate(all="ignore"):
+        out = law.closed_loop(var[:n], var[n:], DUAL_OPS)
+    ok = np.ones(len(xlo), bool)
+    for o in out:
+        ok &= (np.asarray(o.lo) == 0.0) & (np.asarray(o.hi) == 0.0)
+    return ok
 
 
 def _sets_reason(rlo, rhi, safe, unsafe) -> str:
@@ -215,10 +307,14 @@ def settle(law, bound, lo, hi, *, unsafe=(), safe=None, sampling_gain, residual=
         i = np.flatnonzero(open_)
         if not len(i):
             break
-        lam, cum = sh.drift(law, bound, lo, hi, d[i], i, sampling_gain)
-        stops = np.all(lam > 0, axis=1)
+        per, cum = sh.drift(law, bound, lo, hi, d[i], i, sampling_gain)
+        stops = np.all(np.isfinite(per), axis=1)
         for j in np.flatnonzero(~stops):
-            k = int(np.argmax(~(lam[j] > 0)))
+            k = int(np.argmax(~np.isfinite(per[j])))
+            if sh.not_at_rest[i[j]]:
+                reason[i[j]] = ("the brake's rest is not proved over its stopping region: "
+                                "f(p, 0, u_r, w) is not 0 there in interval arithmetic")
+                continue
             reason[i[j]] = (
                 f"the brake cannot be shown to stop: its closed loop does not contract at "
                 f"velocity-like states up to {np.round(sh.region[i[j], k] * sh.sv, 4).tolist()} "

@@ -34,7 +34,8 @@ from _fake_run import rrd_verify  # noqa: E402
 from _logged_run import run_logged  # noqa: E402
 
 SAFE = {"skid": Box([-2.5, -1.0, -10.0, -10.0], [2.5, 1.0, 10.0, 10.0]),
-        "puck": Box([-10.0, -10.0, -2.5, -2.5], [10.0, 10.0, 2.5, 2.5])}
+        "puck": Box([-10.0, -10.0, -2.5, -2.5], [10.0, 10.0, 2.5, 2.5]),
+        "sled": Box([-10.0, -2.5], [10.0, 2.5])}
 BAND = IntervalBound(np.array([0.0]), np.array([0.5]))
 """The unknown share of push lost, anywhere in [0, 0.5]."""
 
@@ -68,7 +69,7 @@ def test_a_brake_is_generated_for_systems_laid_out_unlike_the_car():
     assert np.all(_law("skid").K[1] == 0)
 
 
-def _monte_carlo(law, lo, hi, n=2000, t_end=10.0, sub=2, seed=0):
+def _monte_carlo(law, lo, hi, band=BAND, n=2000, t_end=10.0, sub=2, seed=0):
     """Escapes from the stopping regions of the box ``[lo, hi]``: ``n`` states of the box
     (its corners first), each under its own unknown function g(x) inside the band, the
     law held over every ``sample_dt`` (RK4, ``sub`` steps a sample), checked at every
@@ -76,7 +77,7 @@ def _monte_carlo(law, lo, hi, n=2000, t_end=10.0, sub=2, seed=0):
     system = law.system
     cert = ReturnCertifier(system, law, (), Box(np.full(system.n, -np.inf),
                                                  np.full(system.n, np.inf)))
-    (why, rlo, rhi), = settle(law, BAND, lo[None], hi[None],
+    (why, rlo, rhi), = settle(law, band, lo[None], hi[None],
                               sampling_gain=cert._sampling_gain)
     assert not why, why
     rng = np.random.default_rng(seed)
@@ -86,8 +87,10 @@ def _monte_carlo(law, lo, hi, n=2000, t_end=10.0, sub=2, seed=0):
     freq, phase = 3.0 * rng.random(n), 6.3 * rng.random(n)
     gi = list(system.gp_inputs)
 
-    def g(x):  # inside [0, 0.5] = BAND
-        return (0.25 + 0.25 * np.sin(freq * x[:, gi[0]] + phase))[:, None]
+    glo, ghi = float(band.lo[0]), float(band.hi[0])
+
+    def g(x):  # inside the band
+        return (glo + (ghi - glo) * (0.5 + 0.5 * np.sin(freq * x[:, gi[0]] + phase)))[:, None]
 
     def f(x, u):
         out = system.field(list(x.T), list(u.T), list(g(x).T), NUMPY_OPS)
@@ -109,12 +112,14 @@ def _monte_carlo(law, lo, hi, n=2000, t_end=10.0, sub=2, seed=0):
     return escapes, float(np.max(np.abs(x[:, law.velocity])))
 
 
-@pytest.mark.parametrize("name, lo, hi", [
-    ("skid", [1.0, -0.2, 0.0, 0.0], [1.5, 0.2, 0.2, 0.2]),
-    ("puck", [0.0, 0.0, 0.8, -0.6], [0.2, 0.2, 1.2, -0.2]),
+@pytest.mark.parametrize("name, lo, hi, g_hi", [
+    ("skid", [1.0, -0.2, 0.0, 0.0], [1.5, 0.2, 0.2, 0.2], 0.5),
+    ("puck", [0.0, 0.0, 0.8, -0.6], [0.2, 0.2, 1.2, -0.2], 0.5),
+    ("sled", [0.0, 1.0], [0.1, 1.2], 0.95),  # a saturated push: it slows at a rate
 ])
-def test_the_stopping_regions_hold_every_trajectory_of_a_monte_carlo(name, lo, hi):
-    escapes, speed = _monte_carlo(_law(name), np.array(lo), np.array(hi))
+def test_the_stopping_regions_hold_every_trajectory_of_a_monte_carlo(name, lo, hi, g_hi):
+    band = IntervalBound(np.array([0.0]), np.array([g_hi]))
+    escapes, speed = _monte_carlo(_law(name), np.array(lo), np.array(hi), band)
     assert escapes == 0
     assert speed < 0.05  # the oracle ran until the brake had all but stopped
 
@@ -222,3 +227,24 @@ def test_a_run_of_a_system_that_cannot_stop_is_refused_before_it_starts(tmp_path
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1, out.stderr
     assert "controller = 'auto-brake'" in lines[0] and "the unknown ['F'] acts at rest" in lines[0]
+
+
+def test_a_rest_casadi_does_not_simplify_is_proved_over_each_stopping_region():
+    """The sled's saturated push is 0 at rest only through fmin/fmax: the law leaves rest
+    to the certificate, which proves it by interval arithmetic where the band keeps the
+    saturation's limit positive, and refuses where it does not (a limit that turns
+    negative only for g > 21, beyond the design's samples)."""
+    law = _law("sled")
+    assert not law.rest_symbolic
+    lo, hi = np.array([[0.0, 1.0]]), np.array([[0.1, 1.2]])
+    cert = ReturnCertifier(law.system, law, (), SAFE["sled"])
+    assert cert.certify(IntervalBound(np.array([0.0]), np.array([0.95])), lo, hi)[0]
+    odd = declare("odd_sled", states={"x": "m", "v": "m/s"}, inputs={"a": "m/s^2"},
+                  unknowns={"g": ("1", ("x",))}, input_box=([-3.0], [3.0]),
+                  f=lambda x, u, w: [x[1], ca.fmin(ca.fmax(u[0], -(1.0 - ca.fmax(w[0] - 20.0, 0))),
+                                                   1.0 - ca.fmax(w[0] - 20.0, 0)) - 0.1 * x[1]])
+    law = brake_law(odd, _scenario(odd, SAFE["sled"]), _gp(odd, 0.0))
+    cert = ReturnCertifier(odd, law, (), SAFE["sled"])
+    assert cert.certify(IntervalBound(np.array([0.0]), np.array([0.5])), lo, hi)[0]
+    c = cert.certify(IntervalBound(np.array([0.0]), np.array([30.0])), lo, hi)[0]
+    assert not c and "rest is not proved" in c.reason

@@ -35,3 +35,13 @@ def ice(z):
     """The share of push lost (1): an icy patch around x = 2 m."""
     x = np.asarray(z, float)
     return 0.3 * np.exp(-((x - 2.0) ** 2) / 0.5)
+
+sled = declare(
+    "sled", states={"x": "m", "v": "m/s"}, inputs={"a": "m/s^2"},
+    unknowns={"g": ("1", ("x",))}, input_box=([-3.0], [3.0]),
+    f=lambda x, u, w: [x[1], ca.fmin(ca.fmax(u[0], -ca.fmax(2.0 * (1 - w[0]), 0.3)),
+                                     ca.fmax(2.0 * (1 - w[0]), 0.3)) - 0.1 * x[1]],
+)
+"""A sled whose push is friction-limited: the drive saturates at a_max = max(2 (1 - g),
+0.3) m/s^2, g(x) the grip lost on ice. At rest the saturation of 0 is 0, which casadi
+does not simplify: the certificate proves it over each stopping region."""
