@@ -74,6 +74,9 @@ TINY = 1e-12
 """Smallest scale of a box (a box at rest still gets shells)."""
 PAD = 1e-9
 """Relative margin on the contraction rate (rounding is not directed)."""
+MU_SHARE = 0.5
+"""A shell whose proportional rate is below this share of its box's best also tries the
+faces' own fall (module docstring): where a saturated input's slope has dropped."""
 
 
 def _metzler_up(c, r):
@@ -216,16 +219,19 @@ class _Shells:
         lam, drift, err_z = _rates(law, flo, fhi, wlo, whi, sampling_gain,
                                    self.first[i].reshape(-1))
         lam = lam.reshape(len(i), n_lev)
-        # shells 0 .. K-1 may also fall at a rate (a saturated brake); the tail may not
-        err_z = err_z.reshape(len(i), n_lev, -1)[:, :-1]
-        rows = len(i) * (n_lev - 1)
-        mu = _face_rates(
-            law, np.repeat(lo[i][:, self.ip] - d, n_lev - 1, axis=0),
-            np.repeat(hi[i][:, self.ip] + d, n_lev - 1, axis=0),
-            self.levels[i][:, 1:].reshape(rows), self.levels[i][:, :-1].reshape(rows),
-            err_z.reshape(rows, -1), lambda a, b: tuple(np.asarray(v, float) for v in
-                                                        bound.box_bounds(a[:, gi], b[:, gi])))
-        mu = np.concatenate([mu.reshape(len(i), n_lev - 1), np.full((len(i), 1), -np.inf)], 1)
+        # shells 0 .. K-1 whose rate is below MU_SHARE of the box's best may also fall at
+        # a rate (a saturated brake: the Jacobian's slope drops there); the tail may not
+        err_z = err_z.reshape(len(i), n_lev, -1)
+        mu = np.full((len(i), n_lev), -np.inf)
+        weak = lam < MU_SHARE * np.max(lam, axis=1, keepdims=True)
+        weak[:, -1] = False
+        b, k = np.nonzero(weak)
+        if len(b):
+            mu[b, k] = _face_rates(
+                law, lo[i][b][:, self.ip] - d[b], hi[i][b][:, self.ip] + d[b],
+                self.levels[i][b, k + 1], self.levels[i][b, k], err_z[b, k],
+                lambda a, c: tuple(np.asarray(v, float) for v in
+                                   bound.box_bounds(a[:, gi], c[:, gi])))
         if not getattr(law, "rest_symbolic", True):
             # rest proved over the region: G(p, 0, w) = 0 in interval arithmetic for every
             # position reached and every w of the band over the widest shell
