@@ -25,7 +25,9 @@ that *can stop*:
 4. **Coordinates** ``z_s = T_v v`` in which the linear velocity loop ``A_vv - B_v K_v``
    has a Hurwitz Metzler part (the identity when it has one already, else its real modal
    basis), and a shape ``s > 0`` with ``M s < 0`` (``M`` that Metzler part), the box
-   ``|z_s| <= sigma s`` contracting at every scale ``sigma``.
+   ``|z_s| <= sigma s`` contracting at every scale ``sigma``; and the round scale
+   ``|L v|_2`` (``L^T L`` the loop's Lyapunov matrix), which a rotation between the
+   velocities does not enlarge.
 
 The brake is certified by :mod:`safemm.settle` (its stopping regions, sound for every
 unknown function inside the GP band). It is a :class:`~safemm.autolaw.AutoLaw` (the
@@ -40,6 +42,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import solve_continuous_lyapunov
 from scipy.optimize import least_squares
 
 from safemm.autolaw import (
@@ -78,6 +81,10 @@ class BrakeLaw(AutoLaw):
     ``(n_v, n_v)`` (1 per state unit)."""
     shape: np.ndarray | None = None
     """``s``: the contracting box ``|z_s| <= sigma s``'s shape, ``(n_v,)`` positive."""
+    round_coords: np.ndarray | None = None
+    """``L`` of the round scale ``sigma = |L v|_2`` (``(n_v, n_v)``, ``L^T L`` the
+    Lyapunov matrix of the linear velocity loop): for velocities a coupling rotates,
+    which a box's scale cannot follow (:mod:`safemm.settle`)."""
     rest_symbolic: bool = True
     """Whether rest is proved symbolically for every ``p`` and ``w``; else the certificate
     proves it over each stopping region (:func:`rest_refusal`)."""
@@ -231,7 +238,11 @@ def brake_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0
                  rho, np.inf, name=NAME)  # any stable poles: step 4 decides
     gain = np.zeros((system.m, system.n))
     gain[:, iv] = k_v
-    t_v, s = _contraction(a_vv - b_v @ k_v, scale[iv])
+    a_cl = a_vv - b_v @ k_v
+    t_v, s = _contraction(a_cl, scale[iv])
+    # the round scale: A_cl^T P + P A_cl = -diag(1 / s_v^2), P = L^T L
+    p_mat = solve_continuous_lyapunov(a_cl.T, -np.diag(1.0 / scale[iv] ** 2))
+    round_coords = np.linalg.cholesky(0.5 * (p_mat + p_mat.T)).T
     return BrakeLaw(system, x_r, u_r, w_ff, gain, a, b, bw, box, float(sample_dt),
                     tuple(float(v) for v in scale), velocity=vel, coords=t_v, shape=s,
-                    rest_symbolic=rest_is_symbolic(system, u_r, vel))
+                    round_coords=round_coords, rest_symbolic=rest_is_symbolic(system, u_r, vel))

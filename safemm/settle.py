@@ -89,24 +89,23 @@ def _metzler_up(c, r):
     return out
 
 
-def _rates(law, xlo, xhi, wlo, whi, sampling_gain, first):
+def _rates(law, xlo, xhi, wlo, whi, sampling_gain, first, scale="box"):
     """Per region (``(M, n)`` boxes and their ``w`` bounds): the contraction rate
-    ``lambda`` ``(M,)`` (``-inf`` where the bounds do not hold) and the positions' rate
-    per unit of scale ``N`` ``(M, n_p)``. ``first``: the regions of shell 0 (their
-    sample's state lies in them; later shells need ``gamma <= 1 / Q``)."""
+    ``lambda`` ``(M,)`` (``-inf`` where the bounds do not hold), the positions' rate
+    per unit of scale ``N`` ``(M, n_p)`` and the sampling error per unit of scale on each
+    coordinate ``(M, n_v)`` (a box scale; infinite for a round one). ``first``: the regions
+    of shell 0 (their sample's state lies in them; later shells need ``gamma <= 1 / Q``).
+    ``scale``: ``"box"`` or ``"round"`` (module docstring)."""
+    if scale == "round":
+        return _round_rates(law, xlo, xhi, wlo, whi, sampling_gain, first)
     n = xlo.shape[1]
     vel = np.asarray(law.velocity, bool)
     iv, ip = np.flatnonzero(vel), np.flatnonzero(~vel)
     t = np.asarray(law.coords, float)
     ta, tia = np.abs(t), np.abs(np.linalg.inv(t))
     s = np.asarray(law.shape, float)
-    var = variables(np.concatenate([xlo, wlo], 1), np.concatenate([xhi, whi], 1))
     with np.errstate(all="ignore"):
-        out = law.closed_loop(var[:n], var[n:], DUAL_OPS)
-        glo = np.stack([o.glo[:, :n] for o in out], axis=1)
-        ghi = np.stack([o.ghi[:, :n] for o in out], axis=1)
-        jc, jr = 0.5 * (glo + ghi), 0.5 * (ghi - glo)
-        jabs = np.maximum(np.abs(glo), np.abs(ghi))
+        jc, jr, jabs = _loop_jacobian(law, xlo, xhi, wlo, whi)
         ti = np.linalg.inv(t)
         cz = np.einsum("ij,njk,kl->nil", t, jc[:, iv][:, :, iv], ti)
         rz = np.einsum("ij,njk,kl->nil", ta, jr[:, iv][:, :, iv], tia)
@@ -130,6 +129,62 @@ def _rates(law, xlo, xhi, wlo, whi, sampling_gain, first):
         err_z = err[:, iv] @ ta.T
     ok &= np.isfinite(lam) & np.all(np.isfinite(drift), axis=1)
     return np.where(ok, lam, -np.inf), drift, np.where(ok[:, None], err_z, np.inf)
+
+
+def _loop_jacobian(law, xlo, xhi, wlo, whi):
+    """The closed loop's interval Jacobian in the states over boxes: centre, radius and
+    largest magnitude, each ``(M, n, n)``."""
+    n = xlo.shape[1]
+    var = variables(np.concatenate([xlo, wlo], 1), np.concatenate([xhi, whi], 1))
+    out = law.closed_loop(var[:n], var[n:], DUAL_OPS)
+    glo = np.stack([o.glo[:, :n] for o in out], axis=1)
+    ghi = np.stack([o.ghi[:, :n] for o in out], axis=1)
+    return 0.5 * (glo + ghi), 0.5 * (ghi - glo), np.maximum(np.abs(glo), np.abs(ghi))
+
+
+def _round_rates(law, xlo, xhi, wlo, whi, sampling_gain, first):
+    """:func:`_rates` for the round scale ``sigma = |L v|_2`` (``L`` the law's
+    ``round_coords``): in ``z = L v`` the loop is ``z' = M z`` with ``M`` in ``L J_vv L^-1``
+    (centre ``C`` +- radius ``R``), so ``d |z|^2 / dt <= 2 (lambda_max(sym C) + |R|_2)
+    |z|^2`` (``|Delta|_2 <= |R|_2`` for ``|Delta| <= R`` elementwise); a rotation between
+    the velocities is skew in ``sym C`` and costs nothing, where a box pays for it."""
+    n = xlo.shape[1]
+    vel = np.asarray(law.velocity, bool)
+    iv, ip = np.flatnonzero(vel), np.flatnonzero(~vel)
+    el = np.asarray(law.round_coords, float)
+    ea, eia = np.abs(el), np.abs(np.linalg.inv(el))
+    with np.errstate(all="ignore"):
+        jc, jr, jabs = _loop_jacobian(law, xlo, xhi, wlo, whi)
+        ei = np.linalg.inv(el)
+        cz = np.einsum("ij,njk,kl->nil", el, jc[:, iv][:, :, iv], ei)
+        rz = np.einsum("ij,njk,kl->nil", ea, jr[:, iv][:, :, iv], eia)
+        ok = np.all(np.isfinite(cz), axis=(1, 2)) & np.all(np.isfinite(rz), axis=(1, 2))
+        cz, rz = np.where(ok[:, None, None], cz, 0.0), np.where(ok[:, None, None], rz, 0.0)
+        up = np.linalg.eigvalsh(0.5 * (cz + np.swapaxes(cz, 1, 2)))[:, -1] + np.linalg.norm(
+            rz, 2, axis=(1, 2))
+        sv = _round_hull(el)
+        a = jabs[:, :, iv] @ sv
+        gain = sampling_gain(xlo, xhi, wlo, whi)
+        x_rate = np.linalg.solve(np.eye(n) - gain, a[..., None])[..., 0]
+        ok &= (np.max(np.sum(gain, axis=2), axis=1) < 1.0) & np.all(x_rate >= a - 1e-12, axis=1)
+        beta = np.linalg.norm(x_rate[:, iv] @ ea.T, axis=1)
+        dt = float(law.sample_dt)
+        ok &= dt * beta < 1.0
+        gamma = 1.0 / np.maximum(1.0 - dt * beta, 1e-300)
+        ok &= first | (gamma <= 1.0 / Q)
+        err = np.einsum("nij,nj->ni", gain, x_rate) * gamma[:, None]
+        lam = -(up + np.linalg.norm(err[:, iv] @ ea.T, axis=1))
+        lam = lam - PAD * (1.0 + np.max(np.abs(cz) + rz, axis=(1, 2)))
+        drift = jabs[:, ip][:, :, iv] @ sv + err[:, ip]
+    ok &= np.isfinite(lam) & np.all(np.isfinite(drift), axis=1)
+    return (np.where(ok, lam, -np.inf), drift,
+            np.full((len(xlo), len(iv)), np.inf))
+
+
+def _round_hull(el) -> np.ndarray:
+    """Half-widths of ``{v : |L v|_2 <= 1}``: ``sqrt(diag((L^T L)^-1))``."""
+    ei = np.linalg.inv(el)
+    return np.sqrt(np.sum(ei * ei, axis=1))
 
 
 def _face_rates(law, plo, phi, rho_in, rho_out, err_z, wbound):
@@ -182,15 +237,21 @@ class _Shells:
     (``rho_0 ... rho_K``), the scale each shell's Jacobian is taken to (``rho_{k-1}``,
     ``rho_0`` for shell 0), their widths in scale (the tail's: ``rho_K``)."""
 
-    def __init__(self, law, lo, hi) -> None:
+    def __init__(self, law, lo, hi, scale: str = "box") -> None:
         vel = np.asarray(law.velocity, bool)
         self.iv, self.ip = np.flatnonzero(vel), np.flatnonzero(~vel)
-        t = np.asarray(law.coords, float)
-        s = np.asarray(law.shape, float)
-        self.sv = np.abs(np.linalg.inv(t)) @ s  # |v| per unit of scale
-        zc = (0.5 * (lo + hi))[:, self.iv] @ t.T
-        zr = (0.5 * (hi - lo))[:, self.iv] @ np.abs(t).T
-        rho0 = np.maximum(np.max((np.abs(zc) + zr) / s, axis=1), TINY)
+        self.scale = scale
+        c, r = (0.5 * (lo + hi))[:, self.iv], (0.5 * (hi - lo))[:, self.iv]
+        if scale == "round":  # sigma = |L v|_2, at most |(|L| (|c| + r))|_2 on the box
+            el = np.asarray(law.round_coords, float)
+            self.sv = _round_hull(el)
+            rho0 = np.linalg.norm((np.abs(c) + r) @ np.abs(el).T, axis=1)
+        else:  # sigma = max_i |(T v)_i| / s_i
+            t = np.asarray(law.coords, float)
+            s = np.asarray(law.shape, float)
+            self.sv = np.abs(np.linalg.inv(t)) @ s  # |v| per unit of scale
+            rho0 = np.max((np.abs(c @ t.T) + r @ np.abs(t).T) / s, axis=1)
+        rho0 = np.maximum(rho0, TINY)
         self.levels = rho0[:, None] * Q ** np.arange(SHELLS + 1)
         n_lev = self.levels.shape[1]
         self.region = self.levels[:, np.r_[0, 0:n_lev - 1]]
@@ -217,7 +278,7 @@ class _Shells:
         gi = list(law.system.gp_inputs)
         wlo, whi = (np.asarray(v, float) for v in bound.box_bounds(flo[:, gi], fhi[:, gi]))
         lam, drift, err_z = _rates(law, flo, fhi, wlo, whi, sampling_gain,
-                                   self.first[i].reshape(-1))
+                                   self.first[i].reshape(-1), self.scale)
         lam = lam.reshape(len(i), n_lev)
         # shells 0 .. K-1 whose rate is below MU_SHARE of the box's best may also fall at
         # a rate (a saturated brake: the Jacobian's slope drops there); the tail may not
@@ -225,6 +286,7 @@ class _Shells:
         mu = np.full((len(i), n_lev), -np.inf)
         weak = lam < MU_SHARE * np.max(lam, axis=1, keepdims=True)
         weak[:, -1] = False
+        weak &= self.scale == "box"  # the faces of a box
         b, k = np.nonzero(weak)
         if len(b):
             mu[b, k] = _face_rates(
@@ -286,7 +348,8 @@ def _sets_reason(rlo, rhi, safe, unsafe) -> str:
 
 def settle(law, bound, lo, hi, *, unsafe=(), safe=None, sampling_gain, residual=None):
     """Stopping regions of the brake ``law`` from the boxes ``[lo, hi]`` (``(N, n)``)
-    under ``bound`` (module docstring).
+    under ``bound`` (module docstring): with the box scale, then, for the boxes it does not
+    certify and a law with ``round_coords`` (two or more velocities), the round one.
 
     ``sampling_gain(xlo, xhi, wlo, whi) -> (M, n, n)``: ``dt |df/du| |dpi/dx|`` over
     boxes. ``safe`` (a :class:`~safemm.box.Box`) and ``unsafe``: the regions must lie in
@@ -304,7 +367,22 @@ def settle(law, bound, lo, hi, *, unsafe=(), safe=None, sampling_gain, residual=
         why = ("a brake cannot be shown to stop under a model-error bound (planner.residual "
                "acts at rest); use controller = 'auto'")
         return [(why, None, None)] * n_box
-    sh = _Shells(law, lo, hi)
+    out = _settle(law, bound, lo, hi, "box", sampling_gain, safe, unsafe)
+    if getattr(law, "round_coords", None) is None or np.sum(law.velocity) < 2:
+        return out
+    again = [j for j, (why, _, _) in enumerate(out) if why]
+    if again:
+        got = _settle(law, bound, lo[again], hi[again], "round", sampling_gain, safe, unsafe)
+        for j, res in zip(again, got):
+            if not res[0]:
+                out[j] = res
+    return out
+
+
+def _settle(law, bound, lo, hi, scale, sampling_gain, safe, unsafe):
+    """:func:`settle` with one scale (``"box"`` or ``"round"``)."""
+    n_box = len(lo)
+    sh = _Shells(law, lo, hi, scale)
     d = np.zeros((n_box, len(sh.ip)))
     d_cum = np.zeros(sh.levels.shape + (len(sh.ip),))
     reason = [""] * n_box

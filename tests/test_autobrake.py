@@ -23,7 +23,7 @@ from safemm.logging.replay import read_run
 from safemm.planner import Planner
 from safemm.reach import IntervalBound
 from safemm.scenario import load_scenario
-from safemm.settle import settle
+from safemm.settle import _settle, settle
 
 BRAKE = Path(__file__).parent / "scenarios" / "brake"
 sys.path.insert(0, str(BRAKE))
@@ -116,6 +116,7 @@ def _monte_carlo(law, lo, hi, band=BAND, n=2000, t_end=10.0, sub=2, seed=0):
     ("skid", [1.0, -0.2, 0.0, 0.0], [1.5, 0.2, 0.2, 0.2], 0.5),
     ("puck", [0.0, 0.0, 0.8, -0.6], [0.2, 0.2, 1.2, -0.2], 0.5),
     ("sled", [0.0, 1.0], [0.1, 1.2], 0.95),  # a saturated push: it slows at a rate
+    ("puck", [0.0, 0.0, 1.5, 0.0], [0.1, 0.1, 1.6, 0.1], 0.7),  # the round scale only
 ])
 def test_the_stopping_regions_hold_every_trajectory_of_a_monte_carlo(name, lo, hi, g_hi):
     band = IntervalBound(np.array([0.0]), np.array([g_hi]))
@@ -248,3 +249,17 @@ def test_a_rest_casadi_does_not_simplify_is_proved_over_each_stopping_region():
     assert cert.certify(IntervalBound(np.array([0.0]), np.array([0.5])), lo, hi)[0]
     c = cert.certify(IntervalBound(np.array([0.0]), np.array([30.0])), lo, hi)[0]
     assert not c and "rest is not proved" in c.reason
+
+
+def test_a_rotating_coupling_is_certified_with_the_round_scale():
+    """The puck's table turns its velocity: from 1.5 m/s with the band up to 0.7 the box
+    scale cannot show its stop inside the safe box, the round scale can (and the Monte
+    Carlo above holds it)."""
+    law = _law("puck")
+    cert = ReturnCertifier(law.system, law, (), SAFE["puck"])
+    band = IntervalBound(np.array([0.0]), np.array([0.7]))
+    lo, hi = np.array([[0.0, 0.0, 1.5, 0.0]]), np.array([[0.1, 0.1, 1.6, 0.1]])
+    box = _settle(law, band, lo, hi, "box", cert._sampling_gain, SAFE["puck"], ())[0]
+    assert box[0]  # refused
+    c = cert.certify(band, lo, hi)[0]
+    assert c and np.all(c.final.hi[:2] < SAFE["puck"].hi[:2])
