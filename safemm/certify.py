@@ -1060,15 +1060,14 @@ class ReturnCertifier:
     # -- brakes generated from a declared model ------------------------------------------
     def _certify_settle(self, bound, lo, hi, sets: bool = True) -> list[ReturnCertificate]:
         """The stopping regions of a :class:`~safemm.autobrake.BrakeLaw`
-        (:func:`safemm.settle.settle`): certified when every region lies in the safe box
-        and avoids the unsafe boxes (``sets``; without, only that the brake stops); the
-        certificate's ``final`` is the regions' hull (every state after the box)."""
+        (:func:`safemm.settle.settle`): certified when every region avoids the unsafe
+        boxes (``sets``; without, only that the brake stops); the certificate's ``final``
+        is the regions' hull (every state after the box)."""
         from safemm.settle import settle
 
         n = self.system.n
-        got = settle(self.safety, bound, lo, hi, unsafe=self.unsafe,
-                     safe=self.safe if sets else None, sampling_gain=self._sampling_gain,
-                     residual=self.residual)
+        got = settle(self.safety, bound, lo, hi, unsafe=self.unsafe if sets else None,
+                     sampling_gain=self._sampling_gain, residual=self.residual)
         out = []
         e = np.zeros((0, n))
         for i, (why, rlo, rhi) in enumerate(got):

@@ -30,9 +30,6 @@ HINTS = (
     ("stopping region meets an unsafe box",
      "the brake's stopping distance reaches an unsafe box: give the unsafe boxes more room "
      "or start slower"),
-    ("stopping region leaves the safe box",
-     "the brake's stopping distance leaves the safe box: widen the safe box along the "
-     "positions and velocities the stop sweeps"),
     ("brake", "use controller = 'auto', 'auto-brake' or a feedback law"),
     ("unbounded", "the box is unbounded: bound the safe box"),
 )

@@ -38,7 +38,9 @@ enclosed over the region ``R_k = P(D) x {|z_s| <= rho_{k-1} s}``:
 The drifts summed, ``D``, must be at most the drift the regions ``P(D) = [p_lo - D, p_hi +
 D]`` assumed (a fixed point, found by growing ``D``). Every future state then lies in one
 of the boxes ``P(D_{<=k}) x {|z_s| <= rho_k s}`` (its positions moved at most the drift of
-the shells passed), which must lie in the safe box and avoid every unsafe box.
+the shells passed), which must avoid every unsafe box. As for the car's brake, the
+stopped system is its own terminal set: the regions need not lie in the safe box
+``X_s``, which a brake does not return to.
 
 The plant samples the law every ``dt = sample_dt``: ``|f(x, pi(x_k)) - f(x, pi(x))| <=
 S sup |x'|`` (``S = dt |df/du| |dpi/dx|``, :meth:`~safemm.certify.ReturnCertifier.
@@ -337,23 +339,21 @@ def _rest_proved(law, xlo, xhi, wlo, whi) -> np.ndarray:
     return ok
 
 
-def _sets_reason(rlo, rhi, safe, unsafe) -> str:
+def _sets_reason(rlo, rhi, unsafe) -> str:
     """Why the regions ``[rlo, rhi]`` are not a return set (``""`` when they are)."""
-    if not (np.all(rlo >= safe.lo) and np.all(rhi <= safe.hi)):
-        return "the brake's stopping region leaves the safe box"
     if np.any(intersects_any(rlo, rhi, tuple(unsafe))):
         return "the brake's stopping region meets an unsafe box"
     return ""
 
 
-def settle(law, bound, lo, hi, *, unsafe=(), safe=None, sampling_gain, residual=None):
+def settle(law, bound, lo, hi, *, unsafe=None, sampling_gain, residual=None):
     """Stopping regions of the brake ``law`` from the boxes ``[lo, hi]`` (``(N, n)``)
     under ``bound`` (module docstring): with the box scale, then, for the boxes it does not
     certify and a law with ``round_coords`` (two or more velocities), the round one.
 
     ``sampling_gain(xlo, xhi, wlo, whi) -> (M, n, n)``: ``dt |df/du| |dpi/dx|`` over
-    boxes. ``safe`` (a :class:`~safemm.box.Box`) and ``unsafe``: the regions must lie in
-    the one and avoid the others (``safe=None``: no set is checked, for a prediction).
+    boxes. ``unsafe`` (boxes): the regions must avoid them (None: no set is checked, for
+    a prediction).
 
     Returns
     -------
@@ -367,19 +367,19 @@ def settle(law, bound, lo, hi, *, unsafe=(), safe=None, sampling_gain, residual=
         why = ("a brake cannot be shown to stop under a model-error bound (planner.residual "
                "acts at rest); use controller = 'auto'")
         return [(why, None, None)] * n_box
-    out = _settle(law, bound, lo, hi, "box", sampling_gain, safe, unsafe)
+    out = _settle(law, bound, lo, hi, "box", sampling_gain, unsafe)
     if getattr(law, "round_coords", None) is None or np.sum(law.velocity) < 2:
         return out
     again = [j for j, (why, _, _) in enumerate(out) if why]
     if again:
-        got = _settle(law, bound, lo[again], hi[again], "round", sampling_gain, safe, unsafe)
+        got = _settle(law, bound, lo[again], hi[again], "round", sampling_gain, unsafe)
         for j, res in zip(again, got):
             if not res[0]:
                 out[j] = res
     return out
 
 
-def _settle(law, bound, lo, hi, scale, sampling_gain, safe, unsafe):
+def _settle(law, bound, lo, hi, scale, sampling_gain, unsafe):
     """:func:`settle` with one scale (``"box"`` or ``"round"``)."""
     n_box = len(lo)
     sh = _Shells(law, lo, hi, scale)
@@ -415,6 +415,6 @@ def _settle(law, bound, lo, hi, scale, sampling_gain, safe, unsafe):
     for j in range(n_box):
         if not reason[j]:
             rlo, rhi = sh.regions(lo, hi, j, d_cum[j])
-            reason[j] = "" if safe is None else _sets_reason(rlo, rhi, safe, unsafe)
+            reason[j] = "" if unsafe is None else _sets_reason(rlo, rhi, unsafe)
         out.append((reason[j], None, None) if reason[j] else ("", rlo, rhi))
     return out

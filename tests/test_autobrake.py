@@ -69,7 +69,7 @@ def test_a_brake_is_generated_for_systems_laid_out_unlike_the_car():
     assert np.all(_law("skid").K[1] == 0)
 
 
-def _monte_carlo(law, lo, hi, band=BAND, n=2000, t_end=10.0, sub=2, seed=0):
+def _monte_carlo(law, lo, hi, band=BAND, scale=None, n=2000, t_end=10.0, sub=2, seed=0):
     """Escapes from the stopping regions of the box ``[lo, hi]``: ``n`` states of the box
     (its corners first), each under its own unknown function g(x) inside the band, the
     law held over every ``sample_dt`` (RK4, ``sub`` steps a sample), checked at every
@@ -77,8 +77,12 @@ def _monte_carlo(law, lo, hi, band=BAND, n=2000, t_end=10.0, sub=2, seed=0):
     system = law.system
     cert = ReturnCertifier(system, law, (), Box(np.full(system.n, -np.inf),
                                                  np.full(system.n, np.inf)))
-    (why, rlo, rhi), = settle(law, band, lo[None], hi[None],
-                              sampling_gain=cert._sampling_gain)
+    if scale is None:  # the box scale, then the round one where it fails
+        (why, rlo, rhi), = settle(law, band, lo[None], hi[None],
+                                  sampling_gain=cert._sampling_gain)
+    else:
+        (why, rlo, rhi), = _settle(law, band, lo[None], hi[None], scale,
+                                   cert._sampling_gain, None)
     assert not why, why
     rng = np.random.default_rng(seed)
     k = np.arange(2 ** system.n)[:, None] >> np.arange(system.n) & 1
@@ -112,15 +116,16 @@ def _monte_carlo(law, lo, hi, band=BAND, n=2000, t_end=10.0, sub=2, seed=0):
     return escapes, float(np.max(np.abs(x[:, law.velocity])))
 
 
-@pytest.mark.parametrize("name, lo, hi, g_hi", [
-    ("skid", [1.0, -0.2, 0.0, 0.0], [1.5, 0.2, 0.2, 0.2], 0.5),
-    ("puck", [0.0, 0.0, 0.8, -0.6], [0.2, 0.2, 1.2, -0.2], 0.5),
-    ("sled", [0.0, 1.0], [0.1, 1.2], 0.95),  # a saturated push: it slows at a rate
-    ("puck", [0.0, 0.0, 1.5, 0.0], [0.1, 0.1, 1.6, 0.1], 0.7),  # the round scale only
+@pytest.mark.parametrize("name, lo, hi, g_hi, scale", [
+    ("skid", [1.0, -0.2, 0.0, 0.0], [1.5, 0.2, 0.2, 0.2], 0.5, None),
+    ("puck", [0.0, 0.0, 0.8, -0.6], [0.2, 0.2, 1.2, -0.2], 0.5, None),
+    ("sled", [0.0, 1.0], [0.1, 1.2], 0.95, None),  # a saturated push: it slows at a rate
+    ("puck", [0.0, 0.0, 1.5, 0.0], [0.1, 0.1, 1.6, 0.1], 0.7, "round"),
 ])
-def test_the_stopping_regions_hold_every_trajectory_of_a_monte_carlo(name, lo, hi, g_hi):
+def test_the_stopping_regions_hold_every_trajectory_of_a_monte_carlo(name, lo, hi, g_hi,
+                                                                      scale):
     band = IntervalBound(np.array([0.0]), np.array([g_hi]))
-    escapes, speed = _monte_carlo(_law(name), np.array(lo), np.array(hi), band)
+    escapes, speed = _monte_carlo(_law(name), np.array(lo), np.array(hi), band, scale)
     assert escapes == 0
     assert speed < 0.05  # the oracle ran until the brake had all but stopped
 
@@ -252,14 +257,15 @@ def test_a_rest_casadi_does_not_simplify_is_proved_over_each_stopping_region():
 
 
 def test_a_rotating_coupling_is_certified_with_the_round_scale():
-    """The puck's table turns its velocity: from 1.5 m/s with the band up to 0.7 the box
-    scale cannot show its stop inside the safe box, the round scale can (and the Monte
-    Carlo above holds it)."""
+    """The puck's table turns its velocity. From 1 m/s the box scale's stopping region
+    reaches an unsafe box 3 m ahead (the coupling costs it contraction); the round scale's
+    is about half as long and clears it (its Monte Carlo is above)."""
     law = _law("puck")
-    cert = ReturnCertifier(law.system, law, (), SAFE["puck"])
+    wall = Box([3.0, -np.inf, -np.inf, -np.inf], [3.5, np.inf, np.inf, np.inf])
+    cert = ReturnCertifier(law.system, law, (wall,), SAFE["puck"])
     band = IntervalBound(np.array([0.0]), np.array([0.7]))
-    lo, hi = np.array([[0.0, 0.0, 1.5, 0.0]]), np.array([[0.1, 0.1, 1.6, 0.1]])
-    box = _settle(law, band, lo, hi, "box", cert._sampling_gain, SAFE["puck"], ())[0]
-    assert box[0]  # refused
+    lo, hi = np.array([[0.0, 0.0, 1.0, 0.0]]), np.array([[0.1, 0.1, 1.1, 0.1]])
+    box = _settle(law, band, lo, hi, "box", cert._sampling_gain, (wall,))[0]
+    assert "meets an unsafe box" in box[0]
     c = cert.certify(band, lo, hi)[0]
-    assert c and np.all(c.final.hi[:2] < SAFE["puck"].hi[:2])
+    assert c and c.final.hi[0] < 3.0
