@@ -17,7 +17,8 @@ that *can stop*:
    and the expression (use ``"auto"`` there).
 2. **Gain**: LQR on the velocity-like subsystem ``(A_vv, B_v)`` of the linearisation at
    that point (:func:`~safemm.autolaw.design`, Bryson weights, any stable poles: step 4
-   checks what the certificate needs); the position
+   checks what the certificate needs), gentler until its fastest pole is within
+   :data:`BANDWIDTH` of the plant's sampling rate; the position
    columns of ``K`` are 0, so an input that does not act on a velocity (a steering angle)
    stays at its rest value.
 3. **Saturation** as in ``"auto"``: ``u = c + soft_clip(u_r - c - K_v v)`` inside ``U``;
@@ -206,6 +207,26 @@ def _contraction(a_cl, scale_v):
     )
 
 
+BANDWIDTH = 0.1
+"""Largest ``sample_dt |pole|`` of the brake's linear velocity loop: the plant holds the
+law for ``sample_dt``, and the certificate's sample-and-hold error grows with the loop's
+speed (a gain faster than the samples cannot be shown to brake)."""
+
+
+def _sampled_gain(a_vv, b_v, scale_v, input_range, rho, dt):
+    """The LQR gain of the velocity loop (any stable poles: step 4 checks what the
+    certificate needs), its input weight raised 4-fold until the fastest pole is within
+    :data:`BANDWIDTH` ``/ dt`` (at most 12 times)."""
+    for _ in range(13):
+        k_v = design(a_vv, b_v, scale_v, input_range, np.ones(len(a_vv), bool), rho, np.inf,
+                     name=NAME)
+        fastest = float(np.max(np.abs(np.linalg.eigvals(a_vv - b_v @ k_v))))
+        if dt <= 0 or fastest * dt <= BANDWIDTH:
+            return k_v
+        rho *= 4.0
+    return k_v
+
+
 def brake_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0) -> BrakeLaw:
     """The ``[safety] controller = "auto-brake"`` law of ``system`` (module docstring).
 
@@ -234,8 +255,8 @@ def brake_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0
     a, b, bw = _jacobians(system, x_r, u_r, w_ff)
     iv = np.flatnonzero(vel)
     a_vv, b_v = a[np.ix_(iv, iv)], b[iv]
-    k_v = design(a_vv, b_v, scale[iv], SHARE * 0.5 * (box.hi - box.lo), np.ones(len(iv), bool),
-                 rho, np.inf, name=NAME)  # any stable poles: step 4 decides
+    k_v = _sampled_gain(a_vv, b_v, scale[iv], SHARE * 0.5 * (box.hi - box.lo), rho,
+                        float(sample_dt))
     gain = np.zeros((system.m, system.n))
     gain[:, iv] = k_v
     a_cl = a_vv - b_v @ k_v

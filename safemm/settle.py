@@ -18,7 +18,8 @@ segment (and every ``w`` of the GP band over it). In the brake's coordinates
 ``z_s = T_v v`` let ``sigma = max_i |z_s,i| / s_i`` (the scale of the state in the
 contracting box ``|z_s| <= sigma s``). Over a *shell* of scales ``sigma in [rho_{k+1},
 rho_k]`` (``rho_k = rho_0 q^k``, ``rho_0`` the box's own scale) with the Jacobian ``J``
-enclosed over the region ``R_k = P(D) x {|z_s| <= rho_{k-1} s}``:
+enclosed over the region ``R_k = P(D) x {|z_s| <= rho_{k-LAG} s}`` (``rho_0`` for the first
+:data:`LAG` shells):
 
 - on the face ``z_s,i = sigma s_i`` of the current box,
   ``z_s,i' <= (M s)_i sigma + e_i sigma`` with ``M`` the Metzler upper bound of
@@ -47,8 +48,9 @@ S sup |x'|`` (``S = dt |df/du| |dpi/dx|``, :meth:`~safemm.certify.ReturnCertifie
 _sampling_gain`), ``sup |x'| <= (I - S)^-1 A sigma_max`` with ``A = |J_xv| |T_v^-1| s``,
 and ``sigma_max``, the largest scale since the sample, is at most ``gamma sigma`` with
 ``gamma = 1 / (1 - dt beta)``, ``beta`` the largest rate of ``sigma`` per
-``sigma_max``. Shell ``k`` encloses its Jacobian over scales up to ``rho_{k-1} =
-rho_k / q`` so that ``gamma <= 1 / q`` keeps the sample's state inside it.
+``sigma_max``. Shell ``k`` encloses its Jacobian over scales up to ``rho_{k-LAG} =
+rho_k / q^LAG`` so that ``gamma <= q^-LAG`` keeps the sample's state inside it (the first
+shells' regions reach ``rho_0``, which the sample's state never exceeds).
 
 Assumptions: the unknown function lies inside the bound's band (as everywhere), and the
 plant follows ``f`` exactly (a model-error bound acts at rest, so a brake with a
@@ -66,6 +68,9 @@ __all__ = ["settle", "Q", "SHELLS"]
 
 Q = 0.6
 """Ratio of successive shells' scales."""
+LAG = 2
+"""Shells between a shell and the scale its Jacobian is enclosed to: the sample's state
+may lie up to ``Q ** -LAG`` (2.8) times farther out than the state."""
 SHELLS = 30
 """Shells before the tail (``Q ** SHELLS`` is ``2e-7``)."""
 ROUNDS = 10
@@ -96,7 +101,8 @@ def _rates(law, xlo, xhi, wlo, whi, sampling_gain, first, scale="box"):
     ``lambda`` ``(M,)`` (``-inf`` where the bounds do not hold), the positions' rate
     per unit of scale ``N`` ``(M, n_p)`` and the sampling error per unit of scale on each
     coordinate ``(M, n_v)`` (a box scale; infinite for a round one). ``first``: the regions
-    of shell 0 (their sample's state lies in them; later shells need ``gamma <= 1 / Q``).
+    of the first :data:`LAG` shells (their sample's state lies in them; later shells need
+    ``gamma <= Q ** -LAG``).
     ``scale``: ``"box"`` or ``"round"`` (module docstring)."""
     if scale == "round":
         return _round_rates(law, xlo, xhi, wlo, whi, sampling_gain, first)
@@ -122,7 +128,7 @@ def _rates(law, xlo, xhi, wlo, whi, sampling_gain, first, scale="box"):
         dt = float(law.sample_dt)
         ok &= dt * beta < 1.0
         gamma = 1.0 / np.maximum(1.0 - dt * beta, 1e-300)
-        ok &= first | (gamma <= 1.0 / Q)
+        ok &= first | (gamma <= Q ** -LAG)
         err = np.einsum("nij,nj->ni", gain, x_rate) * gamma[:, None]
         rate = (np.einsum("nij,j->ni", m_up, s) + err[:, iv] @ ta.T) / s
         lam = -np.max(rate, axis=1)
@@ -173,7 +179,7 @@ def _round_rates(law, xlo, xhi, wlo, whi, sampling_gain, first):
         dt = float(law.sample_dt)
         ok &= dt * beta < 1.0
         gamma = 1.0 / np.maximum(1.0 - dt * beta, 1e-300)
-        ok &= first | (gamma <= 1.0 / Q)
+        ok &= first | (gamma <= Q ** -LAG)
         err = np.einsum("nij,nj->ni", gain, x_rate) * gamma[:, None]
         lam = -(up + np.linalg.norm(err[:, iv] @ ea.T, axis=1))
         lam = lam - PAD * (1.0 + np.max(np.abs(cz) + rz, axis=(1, 2)))
@@ -236,8 +242,8 @@ def _face_rates(law, plo, phi, rho_in, rho_out, err_z, wbound):
 
 class _Shells:
     """The shells of every box (module docstring): their scales ``levels`` ``(N, L)``
-    (``rho_0 ... rho_K``), the scale each shell's Jacobian is taken to (``rho_{k-1}``,
-    ``rho_0`` for shell 0), their widths in scale (the tail's: ``rho_K``)."""
+    (``rho_0 ... rho_K``), the scale each shell's Jacobian is taken to (``rho_{k-LAG}``,
+    ``rho_0`` for the first ones), their widths in scale (the tail's: ``rho_K``)."""
 
     def __init__(self, law, lo, hi, scale: str = "box") -> None:
         vel = np.asarray(law.velocity, bool)
@@ -256,9 +262,9 @@ class _Shells:
         rho0 = np.maximum(rho0, TINY)
         self.levels = rho0[:, None] * Q ** np.arange(SHELLS + 1)
         n_lev = self.levels.shape[1]
-        self.region = self.levels[:, np.r_[0, 0:n_lev - 1]]
+        self.region = self.levels[:, np.maximum(np.arange(n_lev) - LAG, 0)]
         self.first = np.zeros(self.levels.shape, bool)
-        self.first[:, 0] = True
+        self.first[:, :LAG] = True
         self.widths = np.concatenate([self.levels[:, :-1] - self.levels[:, 1:],
                                       self.levels[:, -1:]], axis=1)
         self.not_at_rest = np.zeros(len(lo), bool)
