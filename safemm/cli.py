@@ -640,10 +640,12 @@ def summary_line(summary: dict) -> str:
                 uncertified == steps) else ""
             parts.append(f"{every}why: {top} ({why[top]} steps)")
     why_all = summary.get("fallback_reasons") or {}
-    if fallback and fallback == steps and not uncertified and why_all:
-        # certified on every step, but never anything else: say why it never explored
+    mostly = (not summary.get("reached_goal") and steps and 2 * (fallback or 0) >= steps)
+    if fallback and (fallback == steps or mostly) and not uncertified and why_all:
+        # certified, but (almost) never anything else: say why it did not explore
         top = max(why_all, key=why_all.get)
-        parts.append(f"fell back on every step, why: {top} ({why_all[top]} steps)")
+        every = "every step" if fallback == steps else f"{fallback} of {steps} steps"
+        parts.append(f"fell back on {every}, why: {top} ({why_all[top]} steps)")
     held, why_held = summary.get("held_steps"), summary.get("held_reasons") or {}
     if held and why_held and not summary.get("reached_goal"):
         # certified, but standing still: say why it did not move nearer the goal

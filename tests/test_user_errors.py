@@ -254,3 +254,16 @@ def test_the_every_step_line_is_not_claimed_when_some_steps_explored():
          "fallback_steps": 2, "uncertified_fallback_steps": 0,
          "fallback_reasons": {"no explore plan stays within the sets (infeasible)": 2}}
     assert "every step" not in summary_line(s)
+
+
+def test_a_run_that_mostly_falls_back_without_reaching_says_why():
+    """Half the steps or more in certified fallback and the goal not reached: the
+    one-line summary says how many and why (the most frequent reason)."""
+    summary = {"scenario": "x", "plant": "ode", "reached_goal": False, "steps": 10,
+               "modes": {"goal": 0, "explore": 4, "fallback": 6}, "fallback_steps": 6,
+               "uncertified_fallback_steps": 0, "unsafe_entries": 0,
+               "fallback_reasons": {"the brake cannot be shown to stop": 5, "other": 1}}
+    line = summary_line(summary)
+    assert "fell back on 6 of 10 steps, why: the brake cannot be shown to stop (5 steps)" in line
+    reached = dict(summary, reached_goal=True)
+    assert "fell back on" not in summary_line(reached)
