@@ -640,7 +640,8 @@ def summary_line(summary: dict) -> str:
                 uncertified == steps) else ""
             parts.append(f"{every}why: {top} ({why[top]} steps)")
     why_all = summary.get("fallback_reasons") or {}
-    mostly = (not summary.get("reached_goal") and steps and 2 * (fallback or 0) >= steps)
+    mostly = (not summary.get("reached_goal") and isinstance(steps, int) and steps > 0
+              and isinstance(fallback, int) and 2 * fallback >= steps)
     if fallback and (fallback == steps or mostly) and not uncertified and why_all:
         # certified, but (almost) never anything else: say why it did not explore
         top = max(why_all, key=why_all.get)

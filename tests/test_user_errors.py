@@ -267,3 +267,6 @@ def test_a_run_that_mostly_falls_back_without_reaching_says_why():
     assert "fell back on 6 of 10 steps, why: the brake cannot be shown to stop (5 steps)" in line
     reached = dict(summary, reached_goal=True)
     assert "fell back on" not in summary_line(reached)
+    # a run that ended before its first step has no counts yet
+    assert "fell back on" not in summary_line({"scenario": "x", "fallback_reasons": {"a": 1},
+                                                "fallback_steps": 1})
