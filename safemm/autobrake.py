@@ -60,7 +60,7 @@ from safemm.autolaw import (
 )
 from safemm.certify import real_eigenbasis
 
-__all__ = ["BrakeLaw", "brake_law", "rest_refusal", "rest_is_symbolic"]
+__all__ = ["BrakeLaw", "brake_law", "rest_refusal"]
 
 NAME = "auto-brake"
 """The ``[safety] controller`` value of this module."""
@@ -107,30 +107,26 @@ REST_W = 10.0
 
 def rest_refusal(system, u_r, velocity, safe=None) -> str | None:
     """None when rest under ``u_r`` holds for every position ``p`` and every ``w``, or may
-    hold; else the first component that does not, in one line.
-
-    ``f(p, 0, u_r, w)`` is simplified by casadi; a component that is structurally 0 holds
-    everywhere. One that is not (a saturation ``fmin(fmax(a, -a_max), a_max)`` at
-    ``a = 0``) is evaluated at :data:`REST_SAMPLES` random points (positions in ``safe``
-    where it is bounded, else in +-10; unknowns in +-:data:`REST_W`): any value not 0
-    refuses, naming the expression; all 0 leaves it to the certificate, which proves rest
-    over each stopping region by interval arithmetic (:mod:`safemm.settle`). Use
-    :func:`rest_is_symbolic` to tell the two apart."""
+    hold; else the first component that does not, in one line (:func:`_rest`)."""
     return _rest(system, u_r, velocity, safe)[0]
 
 
-def rest_is_symbolic(system, u_r, velocity) -> bool:
-    """Whether ``f(p, 0, u_r, w)`` simplifies to 0 in every component (casadi)."""
-    return _rest(system, u_r, velocity, None)[1]
-
-
 def _rest(system, u_r, velocity, safe):
+    """``(reason, symbolic)``: whether rest under ``u_r`` holds, and how.
+
+    ``f(p, 0, u_r, w)`` is simplified by casadi; a component that is structurally 0 holds
+    everywhere (``symbolic``). One that is not (a saturation ``fmin(fmax(a, -a_max),
+    a_max)`` at ``a = 0``) is evaluated at :data:`REST_SAMPLES` random points (positions in
+    ``safe`` where it is bounded, else in +-10; unknowns in +-:data:`REST_W`): any value
+    not 0 refuses, naming the expression; all 0 leaves it to the certificate, which proves
+    rest over each stopping region by interval arithmetic (:mod:`safemm.settle`)."""
     xs = ca.SX.sym("x", system.n)
     ws = ca.SX.sym("w", system.p)
     vel = np.asarray(velocity, bool)
     x_rest = ca.vertcat(*[ca.SX(0) if vel[i] else xs[i] for i in range(system.n)])
     f = system.function(x_rest, ca.DM(np.asarray(u_r, float)), ws)
-    left = [i for i in range(system.n) if not ca.simplify(f[i]).is_zero()]
+    simple = [ca.simplify(f[i]) for i in range(system.n)]
+    left = [i for i in range(system.n) if not simple[i].is_zero()]
     if not left:
         return None, True
     rng = np.random.default_rng(0)
@@ -143,8 +139,7 @@ def _rest(system, u_r, velocity, safe):
     for i in left:
         if np.all(vals[i] == 0.0):
             continue
-        e = ca.simplify(f[i])
-        name = system.state_names[i]
+        e, name = simple[i], system.state_names[i]
         if ca.depends_on(e, ws):
             return (f"the unknown {list(system.disturbance_names)} acts at rest: {name}' = {e} "
                     f"at zero velocity, so no brake holds the {system.name} at rest for every "
@@ -154,8 +149,8 @@ def _rest(system, u_r, velocity, safe):
     return None, False
 
 
-def _rest_input(system, x_r, w_ff, box, scale, vel, safe) -> np.ndarray:
-    """``u_r`` (module docstring, step 1)."""
+def _rest_input(system, x_r, w_ff, box, scale, vel, safe):
+    """``(u_r, symbolic)`` (module docstring, step 1; ``symbolic`` as :func:`_rest`)."""
     c = 0.5 * (box.lo + box.hi)
     half = 0.5 * (box.hi - box.lo)
     sol = least_squares(lambda u: system.f(x_r, u, w_ff) / scale, c, bounds=(box.lo, box.hi),
@@ -164,7 +159,7 @@ def _rest_input(system, x_r, w_ff, box, scale, vel, safe) -> np.ndarray:
     for dec in ROUNDINGS:
         u = np.where(np.abs(sol.x) <= 1e-9 * half, 0.0, sol.x) if dec is None else np.round(
             sol.x, dec)
-        why = rest_refusal(system, u, vel, safe)
+        why, symbolic = _rest(system, u, vel, safe)
         if why is None:
             break
     if why is not None:
@@ -177,7 +172,7 @@ def _rest_input(system, x_r, w_ff, box, scale, vel, safe) -> np.ndarray:
             f"{100 * (1 - KNEE):.0f} % of the edge of U [{box.lo[j]:g}, {box.hi[j]:g}]: no "
             "authority is left to brake; widen the input box"
         )
-    return u
+    return u, symbolic
 
 
 def _contraction(a_cl, scale_v):
@@ -251,7 +246,7 @@ def brake_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0
     gi = list(system.gp_inputs)
     w_ff = np.asarray(gp.predict(x_r[gi][None])[0], float).reshape(system.p)
     box = scenario.input_box
-    u_r = _rest_input(system, x_r, w_ff, box, scale, vel, scenario.safe)
+    u_r, symbolic = _rest_input(system, x_r, w_ff, box, scale, vel, scenario.safe)
     a, b, bw = _jacobians(system, x_r, u_r, w_ff)
     iv = np.flatnonzero(vel)
     a_vv, b_v = a[np.ix_(iv, iv)], b[iv]
@@ -266,4 +261,4 @@ def brake_law(system, scenario, gp, *, sample_dt: float = 0.01, rho: float = 1.0
     round_coords = np.linalg.cholesky(0.5 * (p_mat + p_mat.T)).T
     return BrakeLaw(system, x_r, u_r, w_ff, gain, a, b, bw, box, float(sample_dt),
                     tuple(float(v) for v in scale), velocity=vel, coords=t_v, shape=s,
-                    round_coords=round_coords, rest_symbolic=rest_is_symbolic(system, u_r, vel))
+                    round_coords=round_coords, rest_symbolic=symbolic)

@@ -106,35 +106,21 @@ def _rates(law, xlo, xhi, wlo, whi, sampling_gain, first, scale="box"):
     ``scale``: ``"box"`` or ``"round"`` (module docstring)."""
     if scale == "round":
         return _round_rates(law, xlo, xhi, wlo, whi, sampling_gain, first)
-    n = xlo.shape[1]
-    vel = np.asarray(law.velocity, bool)
-    iv, ip = np.flatnonzero(vel), np.flatnonzero(~vel)
+    iv = np.flatnonzero(np.asarray(law.velocity, bool))
     t = np.asarray(law.coords, float)
-    ta, tia = np.abs(t), np.abs(np.linalg.inv(t))
+    ta = np.abs(t)
     s = np.asarray(law.shape, float)
     with np.errstate(all="ignore"):
         jc, jr, jabs = _loop_jacobian(law, xlo, xhi, wlo, whi)
-        ti = np.linalg.inv(t)
-        cz = np.einsum("ij,njk,kl->nil", t, jc[:, iv][:, :, iv], ti)
-        rz = np.einsum("ij,njk,kl->nil", ta, jr[:, iv][:, :, iv], tia)
-        m_up = _metzler_up(cz, rz)
-        sv = tia @ s  # |v| per unit of scale
-        a = jabs[:, :, iv] @ sv  # |G| per unit of scale (mean value from rest)
-        gain = sampling_gain(xlo, xhi, wlo, whi)
-        eye = np.eye(n)
-        x_rate = np.linalg.solve(eye - gain, a[..., None])[..., 0]
-        ok = (np.max(np.sum(gain, axis=2), axis=1) < 1.0) & np.all(x_rate >= a - 1e-12, axis=1)
-        beta = np.max((x_rate[:, iv] @ ta.T) / s, axis=1)
-        dt = float(law.sample_dt)
-        ok &= dt * beta < 1.0
-        gamma = 1.0 / np.maximum(1.0 - dt * beta, 1e-300)
-        ok &= first | (gamma <= Q ** -LAG)
-        err = np.einsum("nij,nj->ni", gain, x_rate) * gamma[:, None]
-        rate = (np.einsum("nij,j->ni", m_up, s) + err[:, iv] @ ta.T) / s
+        m_up = _metzler_up(*_similar(t, jc, jr, iv))
+        sv = np.abs(np.linalg.inv(t)) @ s  # |v| per unit of scale
+        # sigma = max_i |(T v)_i| / s_i: its rate per unit of |v'|
+        ok, err, drift = _sampled(law, xlo, xhi, wlo, whi, jabs, sv,
+                                  lambda v: np.max((v @ ta.T) / s, axis=1), sampling_gain, first)
+        err_z = err[:, iv] @ ta.T
+        rate = (np.einsum("nij,j->ni", m_up, s) + err_z) / s
         lam = -np.max(rate, axis=1)
         lam = lam - PAD * (1.0 + np.max(np.abs(m_up), axis=(1, 2)))
-        drift = jabs[:, ip][:, :, iv] @ sv + err[:, ip]
-        err_z = err[:, iv] @ ta.T
     ok &= np.isfinite(lam) & np.all(np.isfinite(drift), axis=1)
     return np.where(ok, lam, -np.inf), drift, np.where(ok[:, None], err_z, np.inf)
 
@@ -150,40 +136,59 @@ def _loop_jacobian(law, xlo, xhi, wlo, whi):
     return 0.5 * (glo + ghi), 0.5 * (ghi - glo), np.maximum(np.abs(glo), np.abs(ghi))
 
 
+def _similar(t, jc, jr, iv):
+    """The velocity block ``J_vv`` (centre ``jc``, radius ``jr``) in coordinates
+    ``z = t v``: centre ``t J_c t^-1`` and radius ``|t| J_r |t^-1|``."""
+    ti = np.linalg.inv(t)
+    return (np.einsum("ij,njk,kl->nil", t, jc[:, iv][:, :, iv], ti),
+            np.einsum("ij,njk,kl->nil", np.abs(t), jr[:, iv][:, :, iv], np.abs(ti)))
+
+
+def _sampled(law, xlo, xhi, wlo, whi, jabs, sv, rate_of, sampling_gain, first):
+    """The sample-and-hold terms of a scale (module docstring) over regions: ``(ok, err,
+    drift)``, ``err`` ``(M, n)`` the bound of ``|f(x, pi(x_k)) - f(x, pi(x))|`` per unit of
+    scale (``gamma`` included) and ``drift`` ``(M, n_p)`` the positions' rate per unit of
+    scale. ``sv``: ``|v|`` per unit of scale; ``rate_of(v)``: the scale's rate of change
+    per unit of ``|v'|`` (``(M, n_v)`` -> ``(M,)``)."""
+    n = xlo.shape[1]
+    vel = np.asarray(law.velocity, bool)
+    iv, ip = np.flatnonzero(vel), np.flatnonzero(~vel)
+    a = jabs[:, :, iv] @ sv  # |G| per unit of scale (mean value from rest)
+    gain = sampling_gain(xlo, xhi, wlo, whi)
+    x_rate = np.linalg.solve(np.eye(n) - gain, a[..., None])[..., 0]
+    ok = (np.max(np.sum(gain, axis=2), axis=1) < 1.0) & np.all(x_rate >= a - 1e-12, axis=1)
+    beta = rate_of(x_rate[:, iv])
+    dt = float(law.sample_dt)
+    ok &= dt * beta < 1.0
+    gamma = 1.0 / np.maximum(1.0 - dt * beta, 1e-300)
+    ok &= first | (gamma <= Q ** -LAG)
+    err = np.einsum("nij,nj->ni", gain, x_rate) * gamma[:, None]
+    return ok, err, jabs[:, ip][:, :, iv] @ sv + err[:, ip]
+
+
 def _round_rates(law, xlo, xhi, wlo, whi, sampling_gain, first):
     """:func:`_rates` for the round scale ``sigma = |L v|_2`` (``L`` the law's
     ``round_coords``): in ``z = L v`` the loop is ``z' = M z`` with ``M`` in ``L J_vv L^-1``
     (centre ``C`` +- radius ``R``), so ``d |z|^2 / dt <= 2 (lambda_max(sym C) + |R|_2)
     |z|^2`` (``|Delta|_2 <= |R|_2`` for ``|Delta| <= R`` elementwise); a rotation between
     the velocities is skew in ``sym C`` and costs nothing, where a box pays for it."""
-    n = xlo.shape[1]
-    vel = np.asarray(law.velocity, bool)
-    iv, ip = np.flatnonzero(vel), np.flatnonzero(~vel)
+    iv = np.flatnonzero(np.asarray(law.velocity, bool))
     el = np.asarray(law.round_coords, float)
-    ea, eia = np.abs(el), np.abs(np.linalg.inv(el))
+    ea = np.abs(el)
     with np.errstate(all="ignore"):
         jc, jr, jabs = _loop_jacobian(law, xlo, xhi, wlo, whi)
-        ei = np.linalg.inv(el)
-        cz = np.einsum("ij,njk,kl->nil", el, jc[:, iv][:, :, iv], ei)
-        rz = np.einsum("ij,njk,kl->nil", ea, jr[:, iv][:, :, iv], eia)
+        cz, rz = _similar(el, jc, jr, iv)
         ok = np.all(np.isfinite(cz), axis=(1, 2)) & np.all(np.isfinite(rz), axis=(1, 2))
         cz, rz = np.where(ok[:, None, None], cz, 0.0), np.where(ok[:, None, None], rz, 0.0)
         up = np.linalg.eigvalsh(0.5 * (cz + np.swapaxes(cz, 1, 2)))[:, -1] + np.linalg.norm(
             rz, 2, axis=(1, 2))
-        sv = _round_hull(el)
-        a = jabs[:, :, iv] @ sv
-        gain = sampling_gain(xlo, xhi, wlo, whi)
-        x_rate = np.linalg.solve(np.eye(n) - gain, a[..., None])[..., 0]
-        ok &= (np.max(np.sum(gain, axis=2), axis=1) < 1.0) & np.all(x_rate >= a - 1e-12, axis=1)
-        beta = np.linalg.norm(x_rate[:, iv] @ ea.T, axis=1)
-        dt = float(law.sample_dt)
-        ok &= dt * beta < 1.0
-        gamma = 1.0 / np.maximum(1.0 - dt * beta, 1e-300)
-        ok &= first | (gamma <= Q ** -LAG)
-        err = np.einsum("nij,nj->ni", gain, x_rate) * gamma[:, None]
+        # sigma = |L v|_2: its rate per unit of |v'| is at most ||L| |v'||_2
+        fine, err, drift = _sampled(law, xlo, xhi, wlo, whi, jabs, _round_hull(el),
+                                    lambda v: np.linalg.norm(v @ ea.T, axis=1), sampling_gain,
+                                    first)
+        ok &= fine
         lam = -(up + np.linalg.norm(err[:, iv] @ ea.T, axis=1))
         lam = lam - PAD * (1.0 + np.max(np.abs(cz) + rz, axis=(1, 2)))
-        drift = jabs[:, ip][:, :, iv] @ sv + err[:, ip]
     ok &= np.isfinite(lam) & np.all(np.isfinite(drift), axis=1)
     return (np.where(ok, lam, -np.inf), drift,
             np.full((len(xlo), len(iv)), np.inf))
