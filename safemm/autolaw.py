@@ -51,9 +51,9 @@ from scipy.optimize import least_squares
 from safemm.box import Box
 from safemm.interval import NUMPY_OPS, Dual
 
-__all__ = ["AutoLaw", "ModalAutoLaw", "AutoLawError", "auto_law", "check_declared", "tuned_auto_law", "design",
-           "probe_states", "velocity_like", "default_target", "CANDIDATES", "DAMPING", "SHARE",
-           "KNEE"]
+__all__ = ["AutoLaw", "ModalAutoLaw", "AutoLawError", "auto_law", "check_declared",
+           "tuned_auto_law", "design", "probe_states", "velocity_like", "default_target",
+           "CANDIDATES", "DAMPING", "SHARE", "KNEE"]
 
 DAMPING = 0.8
 """Largest ``|Im| / |Re|`` of a closed-loop pole the design accepts (module docstring)."""
@@ -361,9 +361,9 @@ def design(a, b, state_scale, input_range, velocity, rho: float = 1.0,
 
     ``Q = diag(1 / s^2)``, ``R = rho diag(1 / r^2)``; while a pole has ``|Im| > damping
     |Re|`` the velocity-like states' weights are multiplied by 4 (more damping), up to 12
-    times, then the position-like ones divided by 4. ``name``: the controller named in
-    messages. Raises :class:`AutoLawError` when the
-    pair ``(A, B)`` is not stabilisable or no weights give well-damped poles."""
+    times, then the position-like ones divided by 4. Raises :class:`AutoLawError`, naming
+    ``controller = name``, when the pair ``(A, B)`` is not stabilisable or no weights give
+    well-damped poles."""
     s = np.asarray(state_scale, float)
     q0 = 1.0 / s ** 2
     r = rho * np.diag(1.0 / np.asarray(input_range, float) ** 2)

@@ -1081,7 +1081,9 @@ class ReturnCertifier:
 
     def tube(self, bound, x, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """A sound box of the states ``t`` seconds after the point ``x`` under a feedback
-        law (no invariance required), or None when the tube cannot be computed."""
+        law (no invariance required), or None when the tube cannot be computed. For a
+        generated brake (``settles``) the hull of its stopping regions, which holds every
+        state after ``x`` whatever ``t``."""
         if self.kind == "settle":
             got = self._certify_settle(bound, np.asarray(x, float)[None],
                                        np.asarray(x, float)[None], sets=False)[0]
